@@ -1,0 +1,449 @@
+"""The message bus: a small :class:`Bus` interface, its Zenoh implementation and an in-memory
+fake for unit tests (the same interface, the same codec, no network).
+
+Rules from DESIGN.md section 9, built in here so services cannot get them wrong:
+- callbacks only hand samples off to a bounded ring (:class:`Inbox`, latest wins), never block;
+  decoding and replies happen in the service's own threads;
+- images are published express with congestion DROP; twist commands and e-stop with
+  REAL_TIME priority and congestion BLOCK (:class:`QoS`);
+- sessions are context managers and close cleanly on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import fnmatch
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from . import codec
+from .errors import BusError, DecodeError, QueryError
+from .schemas import Reply, Request
+
+log = logging.getLogger(__name__)
+
+
+class QoS(enum.Enum):
+    """Publication classes: DATA (reliable, default priority), IMAGE (express, drop when
+    congested), CONTROL (real-time priority, block rather than drop)."""
+
+    DATA = "data"
+    IMAGE = "image"
+    CONTROL = "control"
+
+
+@dataclass
+class Received:
+    """One sample taken from an inbox: the concrete key it was published on, and its bytes."""
+
+    key: str
+    payload: bytes
+    wall_ns: int = 0
+
+
+class Inbox:
+    """Bounded, thread-safe ring of received samples: when full, the oldest is dropped
+    (``dropped`` counts them). ``put`` never blocks, so it is safe inside a Zenoh callback."""
+
+    def __init__(self, capacity: int = 64) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self._q: collections.deque[Any] = collections.deque(maxlen=capacity)
+        self._cv = threading.Condition()
+        self.dropped = 0
+        self.received = 0
+        self.closed = False
+
+    def put(self, item: Any) -> None:
+        """Hand one item off (non-blocking)."""
+        with self._cv:
+            if len(self._q) == self._q.maxlen:
+                self.dropped += 1
+            self._q.append(item)
+            self.received += 1
+            self._cv.notify()
+
+    def try_recv(self) -> Any | None:
+        """The oldest item, or None if empty."""
+        with self._cv:
+            return self._q.popleft() if self._q else None
+
+    def recv(self, timeout_s: float | None = None) -> Any | None:
+        """The oldest item, waiting up to ``timeout_s`` (None: forever); None on timeout/close."""
+        with self._cv:
+            if not self._cv.wait_for(lambda: self._q or self.closed, timeout=timeout_s):
+                return None
+            return self._q.popleft() if self._q else None
+
+    def drain(self) -> list[Any]:
+        """All queued items, oldest first."""
+        with self._cv:
+            items = list(self._q)
+            self._q.clear()
+            return items
+
+    def latest(self) -> Any | None:
+        """The newest item (the rest are discarded), or None."""
+        items = self.drain()
+        return items[-1] if items else None
+
+    def close(self) -> None:
+        """Wake any waiter; later ``recv`` returns None once empty."""
+        with self._cv:
+            self.closed = True
+            self._cv.notify_all()
+
+
+@dataclass
+class IncomingQuery:
+    """A query waiting in a service's queryable inbox; answer it with :meth:`reply`."""
+
+    key: str
+    payload: bytes | None
+    _respond: Callable[[bytes], None]
+    _answered: bool = field(default=False)
+
+    def request(self) -> Request:
+        """Decode the query body as a :class:`Request` (an empty body is ``Request('')``)."""
+        if not self.payload:
+            return Request(command="")
+        return codec.decode_text_or_msgpack(self.payload, Request)
+
+    def reply(self, reply: Reply) -> None:
+        """Send the answer (once)."""
+        if self._answered:
+            raise BusError(f"query on {self.key} answered twice")
+        self._answered = True
+        self._respond(codec.encode(reply))
+
+
+class LivelinessWatch:
+    """Tracks which liveliness tokens under a key expression are alive (callback-fed)."""
+
+    def __init__(self) -> None:
+        self._alive: set[str] = set()
+        self._lock = threading.Lock()
+        self.changes = 0
+
+    def _set(self, key: str, alive: bool) -> None:
+        with self._lock:
+            if alive:
+                self._alive.add(key)
+            else:
+                self._alive.discard(key)
+            self.changes += 1
+
+    def alive(self) -> bool:
+        """True while at least one matching token is alive."""
+        with self._lock:
+            return bool(self._alive)
+
+    def keys(self) -> set[str]:
+        """The alive token keys."""
+        with self._lock:
+            return set(self._alive)
+
+
+class Bus(Protocol):
+    """What services need from the message bus."""
+
+    def publish(self, key: str, msg: Any, qos: QoS = QoS.DATA) -> None:
+        """Publish a message dataclass (or raw bytes) on ``key``."""
+
+    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
+        """Receive samples matching ``key`` into a ring of ``capacity`` (latest wins)."""
+
+    def queryable(self, key: str, capacity: int = 16) -> Inbox:
+        """Receive :class:`IncomingQuery` items for ``key``; the service answers each."""
+
+    def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Reply:
+        """Ask a queryable and return its :class:`Reply` (raises QueryError on none)."""
+
+    def declare_token(self, key: str) -> Any:
+        """Declare a liveliness token (alive until undeclared or the process dies)."""
+
+    def watch_liveliness(self, key: str) -> LivelinessWatch:
+        """Track liveliness tokens matching ``key``."""
+
+    def close(self) -> None:
+        """Release everything."""
+
+
+def _payload_bytes(msg: Any) -> bytes:
+    if isinstance(msg, bytes | bytearray | memoryview):
+        return bytes(msg)
+    return codec.encode(msg)
+
+
+# --------------------------------------------------------------------------- Zenoh
+
+
+@dataclass
+class BusConfig:
+    """How to join the Zenoh network.
+
+    With ``connect`` or ``listen`` endpoints given, multicast scouting is switched off (tests
+    and deployments name their peers explicitly). ``config_file`` is a Zenoh JSON5 file used as
+    the base configuration.
+    """
+
+    mode: str = "peer"
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    config_file: str | None = None
+    multicast_scouting: bool | None = None
+    key_prefix: str = "drs"
+
+
+def zenoh_config(cfg: BusConfig) -> Any:
+    """Build a ``zenoh.Config`` from :class:`BusConfig`."""
+    import zenoh
+
+    conf = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(cfg.mode))
+    if cfg.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    scouting = cfg.multicast_scouting
+    if scouting is None:
+        scouting = not (cfg.connect or cfg.listen or cfg.config_file)
+    if not scouting:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+class ZenohBus:
+    """:class:`Bus` over a Zenoh session (peer mode by default). Use as a context manager."""
+
+    def __init__(self, cfg: BusConfig) -> None:
+        import zenoh
+
+        self._z = zenoh
+        try:
+            self.session = zenoh.open(zenoh_config(cfg))
+        except Exception as exc:  # zenoh raises ZError
+            raise BusError(f"cannot open Zenoh session: {exc}") from exc
+        self._publishers: dict[tuple[str, QoS], Any] = {}
+        self._entities: list[Any] = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def __enter__(self) -> ZenohBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _publisher(self, key: str, qos: QoS) -> Any:
+        z = self._z
+        with self._lock:
+            pub = self._publishers.get((key, qos))
+            if pub is None:
+                if qos is QoS.IMAGE:
+                    opts = dict(express=True, congestion_control=z.CongestionControl.DROP)
+                elif qos is QoS.CONTROL:
+                    opts = dict(
+                        priority=z.Priority.REAL_TIME,
+                        congestion_control=z.CongestionControl.BLOCK,
+                        express=True,
+                    )
+                else:
+                    opts = {}
+                pub = self.session.declare_publisher(key, **opts)
+                self._publishers[(key, qos)] = pub
+            return pub
+
+    def publish(self, key: str, msg: Any, qos: QoS = QoS.DATA) -> None:
+        self._publisher(key, qos).put(_payload_bytes(msg))
+
+    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
+        inbox = Inbox(capacity)
+
+        def on_sample(sample: Any) -> None:
+            inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
+
+        self._entities.append(self.session.declare_subscriber(key, on_sample))
+        return inbox
+
+    def queryable(self, key: str, capacity: int = 16) -> Inbox:
+        inbox = Inbox(capacity)
+
+        def on_query(query: Any) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            qkey = str(query.key_expr)
+
+            def respond(data: bytes, q: Any = query, k: str = qkey) -> None:
+                q.reply(k, data)
+                q.drop()
+
+            inbox.put(IncomingQuery(qkey, payload, respond))
+
+        self._entities.append(self.session.declare_queryable(key, on_query))
+        return inbox
+
+    def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Reply:
+        replies = self.session.get(key, payload=codec.encode(request), timeout=timeout_s)
+        for r in replies:
+            if r.ok is None:
+                raise QueryError(f"{key}: error reply {r.err.payload.to_bytes()!r}")
+            try:
+                return codec.decode(r.ok.payload.to_bytes(), Reply)
+            except DecodeError as exc:
+                raise QueryError(f"{key}: undecodable reply: {exc}") from exc
+        raise QueryError(f"{key}: no reply within {timeout_s} s (is the service running?)")
+
+    def declare_token(self, key: str) -> Any:
+        token = self.session.liveliness().declare_token(key)
+        self._entities.append(token)
+        return token
+
+    def watch_liveliness(self, key: str) -> LivelinessWatch:
+        watch = LivelinessWatch()
+        put_kind = self._z.SampleKind.PUT
+
+        def on_token(sample: Any) -> None:
+            watch._set(str(sample.key_expr), sample.kind == put_kind)
+
+        self._entities.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
+        return watch
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for ent in self._entities + list(self._publishers.values()):
+            try:
+                ent.undeclare()
+            except Exception as exc:  # already undeclared by session teardown
+                log.debug("undeclare failed: %s", exc)
+        self.session.close()
+
+
+# --------------------------------------------------------------------------- fake
+
+
+def key_matches(pattern: str, key: str) -> bool:
+    """Zenoh-style key matching for the fake bus: ``*`` one chunk, ``**`` any chunks."""
+    pparts, kparts = pattern.split("/"), key.split("/")
+
+    def match(i: int, j: int) -> bool:
+        if i == len(pparts):
+            return j == len(kparts)
+        if pparts[i] == "**":
+            return any(match(i + 1, jj) for jj in range(j, len(kparts) + 1))
+        if j == len(kparts):
+            return False
+        return fnmatch.fnmatchcase(kparts[j], pparts[i]) and match(i + 1, j + 1)
+
+    return match(0, 0)
+
+
+class FakeBus:
+    """In-memory :class:`Bus` for unit tests: synchronous delivery through the real codec.
+
+    ``published`` records every (key, payload) in order; several FakeBus objects can share one
+    ``hub`` to model several processes.
+    """
+
+    def __init__(self, hub: FakeHub | None = None) -> None:
+        self.hub = hub or FakeHub()
+        self.published: list[tuple[str, bytes]] = []
+        self._tokens: list[str] = []
+
+    def __enter__(self) -> FakeBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def publish(self, key: str, msg: Any, qos: QoS = QoS.DATA) -> None:
+        data = _payload_bytes(msg)
+        self.published.append((key, data))
+        self.hub.deliver(key, data)
+
+    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
+        inbox = Inbox(capacity)
+        self.hub.subs.append((key, inbox))
+        return inbox
+
+    def queryable(self, key: str, capacity: int = 16) -> Inbox:
+        inbox = Inbox(capacity)
+        self.hub.queryables.append((key, inbox))
+        return inbox
+
+    def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Reply:
+        for pattern, inbox in self.hub.queryables:
+            if key_matches(pattern, key):
+                box: list[bytes] = []
+                done = threading.Event()
+
+                def respond(data: bytes) -> None:
+                    box.append(data)
+                    done.set()
+
+                inbox.put(IncomingQuery(key, codec.encode(request), respond))
+                if not done.wait(timeout_s):
+                    raise QueryError(f"{key}: no reply within {timeout_s} s")
+                return codec.decode(box[0], Reply)
+        raise QueryError(f"{key}: no queryable")
+
+    def declare_token(self, key: str) -> Any:
+        self._tokens.append(key)
+        self.hub.set_token(key, True)
+        return key
+
+    def undeclare_token(self, key: str) -> None:
+        """Fake-only: withdraw a token (as a dying process would)."""
+        self._tokens.remove(key)
+        self.hub.set_token(key, False)
+
+    def watch_liveliness(self, key: str) -> LivelinessWatch:
+        watch = LivelinessWatch()
+        self.hub.watches.append((key, watch))
+        for token in self.hub.tokens:
+            if key_matches(key, token):
+                watch._set(token, True)
+        return watch
+
+    def close(self) -> None:
+        for token in list(self._tokens):
+            self.undeclare_token(token)
+
+
+@dataclass
+class FakeHub:
+    """The shared 'network' of several :class:`FakeBus` objects."""
+
+    subs: list[tuple[str, Inbox]] = field(default_factory=list)
+    queryables: list[tuple[str, Inbox]] = field(default_factory=list)
+    watches: list[tuple[str, LivelinessWatch]] = field(default_factory=list)
+    tokens: set[str] = field(default_factory=set)
+
+    def deliver(self, key: str, data: bytes) -> None:
+        for pattern, inbox in self.subs:
+            if key_matches(pattern, key):
+                inbox.put(Received(key, data, time.monotonic_ns()))
+
+    def set_token(self, key: str, alive: bool) -> None:
+        (self.tokens.add if alive else self.tokens.discard)(key)
+        for pattern, watch in self.watches:
+            if key_matches(pattern, key):
+                watch._set(key, alive)
+
+
+@contextmanager
+def open_bus(cfg: BusConfig) -> Iterator[ZenohBus]:
+    """Open a :class:`ZenohBus` and close it on exit (the usual way in ``run``)."""
+    bus = ZenohBus(cfg)
+    try:
+        yield bus
+    finally:
+        bus.close()

@@ -1,0 +1,299 @@
+"""Every message that crosses the bus, as a typed dataclass (the wire schemas).
+
+Conventions:
+- ``stamp_ns``: robot-clock time in nanoseconds (simulation time in the twin).
+- ``seq``: per-publisher sequence number, starting at 0.
+- Units are in field names (``_m``, ``_mm``, ``_m_s``, ``_px``, ``_n``, ``_nm``, ``_rad``).
+- Frames: ``world`` is the robot base frame (x forward, y left, z up, metres). Pixel coordinates
+  ``(u, v)`` are in the scene camera's image (u right, v down, origin top-left).
+
+Each class has ``SCHEMA`` (its wire name) and ``VERSION``. The codec (:mod:`common.codec`)
+checks both and the field types. Bump ``VERSION`` on any incompatible change.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+
+class Stage:
+    """Servo stages (DESIGN.md section 5)."""
+
+    IDLE = "idle"
+    APPROACH = "approach"
+    SCAN = "scan"
+    DONE = "done"
+    ABORTED = "aborted"
+    RETRACT = "retract"
+    ALL = (IDLE, APPROACH, SCAN, DONE, ABORTED, RETRACT)
+
+
+class RobotMode:
+    """robot_io modes reported in :class:`RobotState`."""
+
+    IDLE = "idle"  # no fresh command: holding still
+    SERVO = "servo"  # following twist commands from servo
+    HANDHELD = "handheld"  # probe moved by the hand-held operator model
+    PROTECTIVE_STOP = "protective_stop"  # force/workspace limit hit: retracting, then holding
+    ESTOP = "estop"  # latched emergency stop
+
+
+@dataclass
+class RobotState:
+    """Arm state published by robot_io at >= 100 Hz of robot time.
+
+    ``tip_*`` is the DRS probe tip in the world frame. ``ext_force_n`` is the measured external
+    force along +z on the tip (torque sensors on the real arm, contact solver in the twin), an
+    ordinary sensor reading. ``faults`` lists active safety conditions (e.g. ``"watchdog"``,
+    ``"force_limit"``, ``"workspace"``, ``"no_servo_liveliness"``, ``"singularity"``).
+    """
+
+    SCHEMA: ClassVar[str] = "drs.RobotState"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    q_rad: list[float]
+    dq_rad_s: list[float]
+    tip_pos_m: list[float]
+    tip_quat_wxyz: list[float]
+    tip_vel_m_s: list[float]
+    cmd_vel_m_s: list[float]
+    mode: str
+    faults: list[str] = field(default_factory=list)
+    estop: bool = False
+    ext_force_n: float = 0.0
+    last_cmd_seq: int = -1
+    sample_id: str = ""
+
+
+@dataclass
+class Image:
+    """A camera frame. ``encoding`` is ``rgb8`` (H×W×3), ``mono8`` (H×W) or ``jpeg``.
+
+    ``stamp_ns`` is the robot time at which the frame was rendered (exposure time).
+    """
+
+    SCHEMA: ClassVar[str] = "drs.Image"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    camera: str
+    width: int
+    height: int
+    encoding: str
+    data: bytes
+
+    def to_array(self) -> np.ndarray:
+        """Decode to a uint8 array (H×W×3 for colour, H×W for grey)."""
+        if self.encoding == "rgb8":
+            return np.frombuffer(self.data, np.uint8).reshape(self.height, self.width, 3)
+        if self.encoding == "mono8":
+            return np.frombuffer(self.data, np.uint8).reshape(self.height, self.width)
+        if self.encoding == "jpeg":
+            import cv2
+
+            arr = cv2.imdecode(np.frombuffer(self.data, np.uint8), cv2.IMREAD_UNCHANGED)
+            if arr is None:
+                raise ValueError("JPEG payload could not be decoded")
+            return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB) if arr.ndim == 3 else arr
+        raise ValueError(f"unknown image encoding {self.encoding!r}")
+
+    @classmethod
+    def from_array(cls, arr: np.ndarray, *, stamp_ns: int, seq: int, camera: str) -> Image:
+        """Wrap a uint8 array (H×W×3 RGB or H×W grey) without compression."""
+        arr = np.ascontiguousarray(arr, dtype=np.uint8)
+        enc = "rgb8" if arr.ndim == 3 else "mono8"
+        return cls(stamp_ns, seq, camera, arr.shape[1], arr.shape[0], enc, arr.tobytes())
+
+
+@dataclass
+class Twist:
+    """Commanded linear velocity of the probe tip in the world frame (m/s), servo → robot_io.
+
+    Orientation is held by robot_io (probe pointing straight down). ``stamp_ns`` is the robot
+    time of the newest input the command was computed from.
+    """
+
+    SCHEMA: ClassVar[str] = "drs.Twist"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    linear_m_s: list[float]
+    source: str = "servo"
+    source_stamp_ns: int = 0
+
+
+@dataclass
+class Features:
+    """Image features in the scene camera, perception → servo, at 30 Hz.
+
+    ``stamp_ns`` is the stamp of the source image (for predicted outputs: the robot time the
+    prediction is for). ``*_cov_px2`` is the row-major 2×2 covariance of the filtered estimate.
+    An invalid feature carries its last estimate but must not be used for control.
+    """
+
+    SCHEMA: ClassVar[str] = "drs.Features"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    tip_px: list[float]
+    light_px: list[float]
+    tip_cov_px2: list[float]
+    light_cov_px2: list[float]
+    tip_valid: bool
+    light_valid: bool
+    predicted: bool = False
+    tip_conf: float = 0.0
+    light_area_px: float = 0.0
+
+
+@dataclass
+class Height:
+    """Contact height of the probe tip, perception → servo (mm; 0 = standard contact plane,
+    negative = pressed in). ``stamp_ns`` is the source wrist image's stamp."""
+
+    SCHEMA: ClassVar[str] = "drs.Height"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    height_mm: float
+    sigma_mm: float
+    valid: bool
+
+
+@dataclass
+class Target:
+    """A target line in the scene image, CLI → servo. ``speed_mm_s`` is the tip's Cartesian
+    scan speed. ``line_id`` names the line in status, spectra and recordings."""
+
+    SCHEMA: ClassVar[str] = "drs.Target"
+    VERSION: ClassVar[int] = 1
+    start_px: list[float]
+    end_px: list[float]
+    speed_mm_s: float = 5.0
+    line_id: str = ""
+    sample_id: str = ""
+
+
+@dataclass
+class ServoStatus:
+    """Servo's stage and errors at >= 10 Hz. ``reason`` explains an abort or a rejected target."""
+
+    SCHEMA: ClassVar[str] = "drs.ServoStatus"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    stage: str
+    line_id: str = ""
+    reason: str = ""
+    error_px: list[float] = field(default_factory=list)
+    height_err_mm: float = 0.0
+    beta: float = 1.0
+    progress: float = 0.0
+    rejected: int = 0
+
+
+@dataclass
+class EStop:
+    """Emergency stop: ``engage=True`` latches it; only ``engage=False`` (an explicit release)
+    clears it."""
+
+    SCHEMA: ClassVar[str] = "drs.EStop"
+    VERSION: ClassVar[int] = 1
+    engage: bool
+    reason: str = ""
+    source: str = ""
+    stamp_ns: int = 0
+
+
+@dataclass
+class Spectrum:
+    """A calibrated DRS spectrum, spectro → all.
+
+    ``mu_drs`` is ``(R - D) / (W - D)`` after Savitzky–Golay smoothing on ``wavelength_nm``
+    (468–720 nm). ``intensity`` is ``mu_i`` (mean of ``mu_drs``). ``tip_pos_m`` is the probe
+    tip in the world frame at ``stamp_ns``; ``stage`` and ``line_id`` come from servo status.
+    """
+
+    SCHEMA: ClassVar[str] = "drs.Spectrum"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    wavelength_nm: np.ndarray
+    mu_drs: np.ndarray
+    intensity: float
+    stage: str
+    line_id: str
+    tip_pos_m: list[float]
+    integration_time_us: int
+    device: str
+    saturated: bool = False
+    sample_id: str = ""
+
+
+@dataclass
+class SimTruth:
+    """Simulation truth (``drs/sim/**``), robot_io sim → spectro sim and evaluation only.
+
+    perception and servo never read it. ``contact_height_mm`` is 0 at the standard contact plane
+    of the rest surface below the tip and negative when pressed in; ``contact_force_n`` is the
+    normal contact force on the probe.
+    """
+
+    SCHEMA: ClassVar[str] = "drs.SimTruth"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    tip_px: list[float]
+    light_px: list[float]
+    tip_pos_m: list[float]
+    light_pos_m: list[float]
+    contact_height_mm: float
+    contact_force_n: float
+    in_contact: bool
+    sample_id: str
+    surface_xy_m: list[float] = field(default_factory=list)
+
+
+@dataclass
+class Request:
+    """Body of a query to a service's queryable (reset, sample, place, calibrate, ...).
+
+    ``args`` holds the command's arguments; each queryable documents its own.
+    """
+
+    SCHEMA: ClassVar[str] = "drs.Request"
+    VERSION: ClassVar[int] = 1
+    command: str
+    args: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Reply:
+    """Answer of a queryable: ``ok`` with ``data``, or not ok with a clear ``error``."""
+
+    SCHEMA: ClassVar[str] = "drs.Reply"
+    VERSION: ClassVar[int] = 1
+    ok: bool
+    error: str = ""
+    data: dict[str, Any] = field(default_factory=dict)
+
+
+MESSAGE_TYPES: tuple[type, ...] = (
+    RobotState,
+    Image,
+    Twist,
+    Features,
+    Height,
+    Target,
+    ServoStatus,
+    EStop,
+    Spectrum,
+    SimTruth,
+    Request,
+    Reply,
+)
+"""Every wire type, in one tuple (the codec registry and the round-trip test use it)."""
