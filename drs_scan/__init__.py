@@ -1,0 +1,1 @@
+"""drs-scan system level: the ``drs`` command line, launch, evaluation and reports."""
