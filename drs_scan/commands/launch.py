@@ -1,0 +1,84 @@
+"""``drs up``, ``drs down`` and ``drs status``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from common import codec
+from common.bus import ZenohBus
+from common.keys import Keys
+from common.schemas import Request, ServoStatus
+
+from .. import launch
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("up", help="start the services under supervisord and wait until they are alive")
+    p.add_argument("services", nargs="*", help=f"services to start (default: all of {list(launch.SERVICES)})")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override deploy/launch.yaml (e.g. run_dir=runs/x)")
+    p.add_argument("--no-wait", action="store_true", help="do not wait for liveliness tokens")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("down", help="stop every service and the supervisor")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=cmd_down)
+
+    p = sub.add_parser("status", help="supervisor states, liveliness, robot and servo status")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_status)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    cfg = launch.load_launch_config(args.set)
+    launch.up(cfg, args.services or None, wait=not args.no_wait)
+    print(f"drs: up ({', '.join(args.services or cfg.services)}); logs in {cfg.run_dir}/logs")
+    return 0
+
+
+def cmd_down(args: argparse.Namespace) -> int:
+    cfg = launch.load_launch_config(args.set)
+    launch.Supervisor(cfg).shutdown()
+    print("drs: down")
+    return 0
+
+
+def _bus_snapshot(cfg: launch.LaunchConfig, connect: list[str]) -> dict[str, object]:
+    keys = Keys()
+    out: dict[str, object] = {}
+    with ZenohBus(launch.client_bus_config(cfg, connect)) as bus:
+        watch = bus.watch_liveliness(keys.alive("*"))
+        status_box = bus.subscribe(keys.servo_status, capacity=1)
+        deadline = time.monotonic() + 1.5
+        while time.monotonic() < deadline and not status_box.latest():
+            time.sleep(0.05)
+        out["alive"] = sorted(k.rsplit("/", 1)[-1] for k in watch.keys())
+        try:
+            out["robot"] = bus.query(keys.robot_cmd("status"), Request("status"), timeout_s=2.0).data
+        except Exception as exc:  # noqa: BLE001 - reported, not swallowed
+            out["robot"] = f"unavailable: {exc}"
+        got = status_box.latest()
+        if got is not None:
+            st = codec.DecodeCounter().decode(got.key, got.payload, ServoStatus)
+            out["servo"] = codec.to_jsonable(st) if st else "malformed"
+    return out
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    cfg = launch.load_launch_config(args.set)
+    snap = launch.describe(cfg)
+    snap.update(_bus_snapshot(cfg, args.connect or args.env.zenoh_connect))
+    if args.json:
+        print(json.dumps(snap, indent=2, default=str))
+    else:
+        print(f"run dir: {snap['run_dir']}  supervisor: {'running' if snap['supervisor'] else 'stopped'}")
+        for name, state in dict(snap["programs"]).items():  # type: ignore[arg-type]
+            print(f"  {name:12s} {state}")
+        print(f"alive on the bus: {', '.join(snap['alive']) or 'none'}")  # type: ignore[arg-type]
+        print(f"robot: {snap['robot']}")
+        if "servo" in snap:
+            print(f"servo: {snap['servo']}")
+    return 0

@@ -1,0 +1,187 @@
+"""Launching the system under supervisord: ``drs up``, ``drs down``, ``drs status``.
+
+The supervisor configuration is the static file ``deploy/supervisord.conf``; this module fills
+in its ``ENV_DRS_*`` variables (interpreter, run directory, ports, CPU sets, per-service extra
+arguments), starts supervisord, starts the chosen programs and waits until each service's
+liveliness token is on the bus.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.bus import BusConfig, ZenohBus
+from common.config import load_config
+from common.errors import DrsError
+from common.keys import Keys
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parent.parent
+DEPLOY = ROOT / "deploy"
+SERVICES = ("robot_io", "perception", "servo", "spectro")
+
+
+class LaunchError(DrsError):
+    """The supervisor or a service could not be started, stopped or reached."""
+
+
+@dataclass
+class LaunchConfig:
+    """How the system is launched on one host (``deploy/launch.yaml``)."""
+
+    run_dir: str = "runs/current"
+    services: list[str] = field(default_factory=lambda: list(SERVICES))
+    ports: dict[str, int] = field(default_factory=lambda: {s: 7447 + i for i, s in enumerate(SERVICES)})
+    cores_per_service: int = 2
+    ready_timeout_s: float = 60.0
+    extra_args: dict[str, str] = field(default_factory=dict)
+
+    def endpoints(self) -> list[str]:
+        """Every service's listen endpoint (the full loopback mesh)."""
+        return [f"tcp/127.0.0.1:{self.ports[s]}" for s in SERVICES]
+
+
+def load_launch_config(overrides: list[str] | None = None) -> LaunchConfig:
+    """``deploy/launch.yaml`` plus ``key=value`` overrides."""
+    return load_config(LaunchConfig, DEPLOY / "launch.yaml", overrides)
+
+
+def cpu_sets(n_cpus: int, cores_per_service: int) -> dict[str, str]:
+    """taskset CPU lists: disjoint pairs when the machine has enough cores, else all share
+    the first ``cores_per_service`` cores (each service still sees exactly 2 cores)."""
+    out = {}
+    for i, svc in enumerate(SERVICES):
+        first = i * cores_per_service if n_cpus >= cores_per_service * len(SERVICES) else 0
+        last = min(first + cores_per_service, n_cpus) - 1
+        out[svc] = f"{first}-{last}" if last > first else str(first)
+    return out
+
+
+def supervisor_env(cfg: LaunchConfig) -> dict[str, str]:
+    """Environment for supervisord and supervisorctl (fills deploy/supervisord.conf)."""
+    run_dir = Path(cfg.run_dir).resolve()
+    env = dict(os.environ)
+    env["DRS_RUN_DIR"] = str(run_dir)
+    env["DRS_PYTHON"] = sys.executable
+    env["DRS_ZENOH_CONNECT"] = ",".join(cfg.endpoints())
+    for svc, cpus in cpu_sets(os.cpu_count() or 2, cfg.cores_per_service).items():
+        env[f"DRS_CPUS_{svc.upper()}"] = cpus
+        env[f"DRS_PORT_{svc.upper()}"] = str(cfg.ports[svc])
+        env[f"DRS_{svc.upper()}_ARGS"] = cfg.extra_args.get(svc, "")
+    return env
+
+
+class Supervisor:
+    """Thin wrapper over supervisord/supervisorctl for one run directory."""
+
+    def __init__(self, cfg: LaunchConfig) -> None:
+        self.cfg = cfg
+        self.env = supervisor_env(cfg)
+        self.conf = DEPLOY / "supervisord.conf"
+        self.run_dir = Path(self.env["DRS_RUN_DIR"])
+
+    def _bin(self, name: str) -> str:
+        return str(Path(sys.executable).parent / name)
+
+    def ctl(self, *args: str, check: bool = False) -> subprocess.CompletedProcess[str]:
+        """Run ``supervisorctl -c deploy/supervisord.conf ARGS``."""
+        return subprocess.run([self._bin("supervisorctl"), "-c", str(self.conf), *args], env=self.env,
+                              capture_output=True, text=True, check=check, timeout=60)
+
+    def running(self) -> bool:
+        """True if supervisord answers on this run directory's socket."""
+        return (self.run_dir / "supervisor.sock").exists() and self.ctl("pid").returncode == 0
+
+    def start_daemon(self) -> None:
+        """Start supervisord (daemonised) unless it already runs."""
+        if self.running():
+            return
+        (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        proc = subprocess.run([self._bin("supervisord"), "-c", str(self.conf)], env=self.env,
+                              capture_output=True, text=True, timeout=60)
+        if proc.returncode != 0:
+            raise LaunchError(f"supervisord failed: {proc.stderr.strip() or proc.stdout.strip()}")
+        deadline = time.monotonic() + 15
+        while not self.running():
+            if time.monotonic() > deadline:
+                raise LaunchError("supervisord did not come up (see its log in the run directory)")
+            time.sleep(0.1)
+
+    def start(self, services: list[str]) -> None:
+        """Start programs (idempotent)."""
+        out = self.ctl("start", *services)
+        bad = [ln for ln in out.stdout.splitlines() if "ERROR" in ln and "already started" not in ln]
+        if bad:
+            raise LaunchError("; ".join(bad))
+
+    def status(self) -> dict[str, str]:
+        """Program name → supervisor state line."""
+        out = self.ctl("status")
+        rows = {}
+        for line in out.stdout.splitlines():
+            parts = line.split(None, 1)
+            if len(parts) == 2:
+                rows[parts[0]] = parts[1].strip()
+        return rows
+
+    def shutdown(self) -> None:
+        """Stop every program and supervisord."""
+        if self.running():
+            self.ctl("shutdown")
+            deadline = time.monotonic() + 30
+            while self.running() and time.monotonic() < deadline:
+                time.sleep(0.2)
+
+
+def client_bus_config(cfg: LaunchConfig, connect: list[str] | None = None) -> BusConfig:
+    """Bus configuration of a CLI client joining the launched system."""
+    return BusConfig(connect=connect or cfg.endpoints())
+
+
+def wait_alive(bus: ZenohBus, keys: Keys, services: list[str], timeout_s: float) -> None:
+    """Wait until every service's liveliness token is seen (wall time: this is start-up)."""
+    watches = {s: bus.watch_liveliness(keys.alive(s)) for s in services}
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        missing = [s for s, w in watches.items() if not w.alive()]
+        if not missing:
+            return
+        time.sleep(0.1)
+    raise LaunchError(f"services not alive after {timeout_s:.0f} s: {missing} (see logs in the run directory)")
+
+
+def up(cfg: LaunchConfig, services: list[str] | None = None, *, wait: bool = True) -> Supervisor:
+    """Start supervisord and the given services; wait for their liveliness tokens."""
+    chosen = services or cfg.services
+    unknown = sorted(set(chosen) - set(SERVICES))
+    if unknown:
+        raise LaunchError(f"unknown service(s) {unknown}; known: {list(SERVICES)}")
+    sup = Supervisor(cfg)
+    sup.start_daemon()
+    sup.start(chosen)
+    log.info("started %s (logs in %s)", ", ".join(chosen), sup.run_dir / "logs")
+    if wait:
+        with ZenohBus(client_bus_config(cfg)) as bus:
+            wait_alive(bus, Keys(), chosen, cfg.ready_timeout_s)
+    return sup
+
+
+def describe(cfg: LaunchConfig) -> dict[str, object]:
+    """A snapshot for ``drs status``: supervisor states and liveliness on the bus."""
+    sup = Supervisor(cfg)
+    snapshot: dict[str, object] = {"run_dir": str(sup.run_dir), "supervisor": sup.running()}
+    snapshot["programs"] = sup.status() if snapshot["supervisor"] else {}
+    return snapshot
+
+
+def config_summary(cfg: LaunchConfig) -> dict[str, object]:
+    """The launch configuration as a mapping."""
+    return dataclasses.asdict(cfg)
