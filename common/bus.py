@@ -145,7 +145,7 @@ class LivelinessWatch:
         with self._lock:
             return bool(self._alive)
 
-    def keys(self) -> set[str]:
+    def alive_keys(self) -> set[str]:
         """The alive token keys."""
         with self._lock:
             return set(self._alive)
@@ -382,18 +382,22 @@ class FakeBus:
     def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Reply:
         for pattern, inbox in self.hub.queryables:
             if key_matches(pattern, key):
-                box: list[bytes] = []
-                done = threading.Event()
-
-                def respond(data: bytes) -> None:
-                    box.append(data)
-                    done.set()
-
-                inbox.put(IncomingQuery(key, codec.encode(request), respond))
-                if not done.wait(timeout_s):
-                    raise QueryError(f"{key}: no reply within {timeout_s} s")
-                return codec.decode(box[0], Reply)
+                return self._ask(inbox, key, request, timeout_s)
         raise QueryError(f"{key}: no queryable")
+
+    @staticmethod
+    def _ask(inbox: Inbox, key: str, request: Request, timeout_s: float) -> Reply:
+        box: list[bytes] = []
+        done = threading.Event()
+
+        def respond(data: bytes) -> None:
+            box.append(data)
+            done.set()
+
+        inbox.put(IncomingQuery(key, codec.encode(request), respond))
+        if not done.wait(timeout_s):
+            raise QueryError(f"{key}: no reply within {timeout_s} s")
+        return codec.decode(box[0], Reply)
 
     def declare_token(self, key: str) -> Any:
         self._tokens.append(key)

@@ -30,10 +30,9 @@ def add_bench(sub: argparse._SubParsersAction, name: str, help_text: str,
 def emit_json(result: dict, path: str | None) -> None:
     """Print a benchmark result as JSON on stdout, and write it to ``path`` if given."""
     import json
+    import os
     import platform
     from pathlib import Path
-
-    import os
 
     result = {"machine": {"node": platform.node(), "cpus": os.cpu_count(), "python": platform.python_version()},
               **result}

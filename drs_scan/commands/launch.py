@@ -55,7 +55,7 @@ def _bus_snapshot(cfg: launch.LaunchConfig, connect: list[str]) -> dict[str, obj
         deadline = time.monotonic() + 1.5
         while time.monotonic() < deadline and not status_box.latest():
             time.sleep(0.05)
-        out["alive"] = sorted(k.rsplit("/", 1)[-1] for k in watch.keys())
+        out["alive"] = sorted(k.rsplit("/", 1)[-1] for k in watch.alive_keys())
         try:
             out["robot"] = bus.query(keys.robot_cmd("status"), Request("status"), timeout_s=2.0).data
         except Exception as exc:  # noqa: BLE001 - reported, not swallowed

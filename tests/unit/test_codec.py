@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import msgpack
@@ -26,7 +27,8 @@ EXAMPLES = [
     schemas.EStop(True, "operator", "cli", 11),
     schemas.Spectrum(10, 1, np.linspace(468, 720, 5), np.linspace(0.1, 0.5, 5).astype(np.float32), 0.3,
                      "scan", "line-1", [0.5, 0.0, 0.1], 20000, "sim", False, "liver_phantom"),
-    schemas.SimTruth(10, 1, [1.0, 2.0], [3.0, 4.0], [0.5, 0, 0.1], [0.5, 0, 0.09], -0.4, 0.3, True, "lamb_liver", [0.1, 0.2]),
+    schemas.SimTruth(10, 1, [1.0, 2.0], [3.0, 4.0], [0.5, 0, 0.1], [0.5, 0, 0.09], -0.4, 0.3, True,
+                     "lamb_liver", [0.1, 0.2]),
     schemas.Request("reset", {"seed": 3, "sample": "lamb_liver"}),
     schemas.Reply(False, "unknown sample 'x'", {}),
 ]
@@ -104,7 +106,5 @@ def test_decode_counter_counts_and_never_raises() -> None:
 
 @given(st.binary(max_size=256))
 def test_fuzz_random_bytes_never_escape_decode_error(data: bytes) -> None:
-    try:
+    with contextlib.suppress(DecodeError):
         codec.decode(data)
-    except DecodeError:
-        pass
