@@ -1,0 +1,99 @@
+# servo service configuration (defaults of services/servo/config.py; a test checks they agree).
+# Units are in the field names; times are robot time unless the name says wall.
+# Override any field: drs-servo --set ibvs.max_speed_m_s=0.02 --set mixer.use_seed_tuning=true
+#
+# mixer.samples are OUR settings for the twin (h* = 0: the twin's height estimator is trained on
+# the twin's own contact plane). The seed's (Deng et al. 2025), selectable with
+# mixer.use_seed_tuning=true:  liver_phantom h*=0 alpha=0.2; stomach_phantom h*=-2 alpha=0.3;
+#                              rump_steak h*=0 alpha=0.4; lamb_liver h*=1 alpha=0.2 (k not given: 4 mm)
+# jacobian.model_path: no fitted model ships yet (the twin and perception are still being
+# written); until then servo logs an error and uses the analytic model on jacobian.camera.
+jacobian:
+  method: gmm-lls
+  model_path: models/jacobian/gmm_lls.npz
+  allow_analytic_fallback: true
+  temperature: 1.0
+  light_model: surface
+  camera:
+    fx_px: 1100.0
+    fy_px: 1100.0
+    cx_px: 320.0
+    cy_px: 240.0
+    position_m: [0.6, -0.45, 0.45]
+    look_at_m: [0.6, 0.0, 0.1]
+    depth_m: 0.0
+ibvs:
+  gain_zero_per_s: 3.0
+  gain_inf_per_s: 1.2
+  gain_slope_per_s_px: 0.05
+  ki_per_s2: 0.0
+  kd: 0.0
+  integral_limit_m: 0.01
+  max_speed_m_s: 0.03
+height_pid:
+  kp_m_s_per_mm: 0.004
+  ki_m_s2_per_mm: 0.002
+  kd_m_per_mm: 0.0
+  integral_limit_mm_s: 5.0
+  max_speed_m_s: 0.012
+  d_filter_s: 0.05
+mixer:
+  samples:
+    liver_phantom:
+      h_star_mm: 0.0
+      alpha: 0.2
+      k_mm: 4.0
+    stomach_phantom:
+      h_star_mm: 0.0
+      alpha: 0.3
+      k_mm: 4.0
+    rump_steak:
+      h_star_mm: 0.0
+      alpha: 0.4
+      k_mm: 4.0
+    lamb_liver:
+      h_star_mm: 0.0
+      alpha: 0.2
+      k_mm: 4.0
+  default:
+    h_star_mm: 0.0
+    alpha: 0.2
+    k_mm: 4.0
+  use_seed_tuning: false
+  beta_min: null
+  descent_min_m_s: 0.002
+  descent_gain_per_s: 1.5
+stages:
+  approach_tol_px: 2.0
+  height_band_mm: 0.5
+  dwell_s: 0.3
+  approach_timeout_s: 30.0
+  scan_lead_soft_px: 6.0
+  scan_lead_max_px: 15.0
+  scan_abort_err_px: 60.0
+  scan_speed_kp: 0.5
+  scan_speed_ki_per_s: 0.5
+  scan_speed_filter_s: 0.3
+  scan_rate_min_scale: 0.3
+  scan_rate_max_scale: 3.0
+  end_tol_px: 3.0
+  end_timeout_s: 3.0
+  scan_stall_s: 5.0
+  max_press_mm: 5.0
+  retract_mm: 20.0
+  retract_speed_m_s: 0.01
+  retract_timeout_s: 5.0
+safety:
+  hold_after_s: 0.2
+  abort_after_s: 1.0
+  robot_lost_s: 0.3
+  robot_lost_wall_s: 1.0
+  require_robot_liveliness: true
+targets:
+  min_length_px: 5.0
+  min_speed_mm_s: 0.5
+  max_speed_mm_s: 20.0
+  max_id_len: 64
+twist_hz: 30.0
+status_hz: 10.0
+poll_s: 0.005

@@ -1,0 +1,196 @@
+"""Typed configuration of the servo service (defaults mirrored in ``deploy/servo.yaml``).
+
+Units are in the field names. Times are robot time unless a name says ``wall``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+IMAGE_WIDTH_PX = 640
+IMAGE_HEIGHT_PX = 480
+
+
+@dataclass
+class CameraConfig:
+    """A configured pinhole scene camera (used by the analytic Jacobian when no calibrated
+    model file is given). Pose given as a position and a point the optical axis passes through,
+    world frame (m)."""
+
+    fx_px: float = 1100.0
+    fy_px: float = 1100.0
+    cx_px: float = 320.0
+    cy_px: float = 240.0
+    position_m: list[float] = field(default_factory=lambda: [0.6, -0.45, 0.45])
+    look_at_m: list[float] = field(default_factory=lambda: [0.6, 0.0, 0.1])
+    depth_m: float = 0.0  # estimated depth of the features; 0 = distance position → look_at
+
+
+@dataclass
+class JacobianConfig:
+    """Which inverse-Jacobian estimator servo uses.
+
+    ``method``: ``gmm-lls`` | ``kmeans-lls`` | ``analytic``. ``model_path``: a fitted model file
+    (``drs jacobian fit``); for ``analytic`` it is optional (empty = the configured camera).
+    ``allow_analytic_fallback``: when the model file is missing, use the analytic model on the
+    configured camera (logged as an error) instead of refusing to start.
+    ``temperature``: softmax temperature of the GMM-LLS blend (1.0 = the seed's eq. 4).
+    ``light_model``: how the analytic model moves the light centre: ``surface`` (it slides on a
+    horizontal surface below the tip: no z response) or ``rigid`` (the textbook point rigidly
+    attached to the tool, the seed's analytic baseline).
+    """
+
+    method: str = "gmm-lls"
+    model_path: str = "models/jacobian/gmm_lls.npz"
+    allow_analytic_fallback: bool = True
+    temperature: float = 1.0
+    light_model: str = "surface"
+    camera: CameraConfig = field(default_factory=CameraConfig)
+
+
+@dataclass
+class IbvsConfig:
+    """``v = -lambda(|e|) J⁺ e`` with the adaptive gain
+    ``lambda(x) = (l0 - linf) exp(-slope0 x / (l0 - linf)) + linf`` (x = |e| in px): ``l0`` at
+    zero error, ``linf`` far away, ``slope0`` the slope at zero. ``ki_per_s2``/``kd`` add the
+    integral/derivative terms of the visual-servo PID (on the Cartesian error ``J⁺ e``)."""
+
+    gain_zero_per_s: float = 3.0
+    gain_inf_per_s: float = 1.2
+    gain_slope_per_s_px: float = 0.05
+    ki_per_s2: float = 0.0
+    kd: float = 0.0
+    integral_limit_m: float = 0.01
+    max_speed_m_s: float = 0.03
+
+
+@dataclass
+class HeightPidConfig:
+    """Height compensation: PID on ``h* - h`` (mm) giving a vertical tip velocity (m/s)."""
+
+    kp_m_s_per_mm: float = 0.004
+    ki_m_s2_per_mm: float = 0.002
+    kd_m_per_mm: float = 0.0
+    integral_limit_mm_s: float = 5.0
+    max_speed_m_s: float = 0.012
+    d_filter_s: float = 0.05
+
+
+@dataclass
+class SampleTuning:
+    """Mixer settings of one sample: settle height ``h*`` (mm), visual-servo floor ``alpha`` and
+    the distance scale ``k`` (mm) of ``beta = alpha + (1 - alpha)(1 - exp(-d / k))``."""
+
+    h_star_mm: float = 0.0
+    alpha: float = 0.2
+    k_mm: float = 4.0
+
+
+def _twin_tuning() -> dict[str, SampleTuning]:
+    # Ours, for the digital twin. h* = 0 everywhere: the twin's height estimator is trained on
+    # the twin's own contact plane, so the seed's per-sample offsets (which calibrated their
+    # estimator) are not needed; alpha as the seed (it sets how gently VS acts on tissue).
+    return {
+        "liver_phantom": SampleTuning(0.0, 0.2, 4.0),
+        "stomach_phantom": SampleTuning(0.0, 0.3, 4.0),
+        "rump_steak": SampleTuning(0.0, 0.4, 4.0),
+        "lamb_liver": SampleTuning(0.0, 0.2, 4.0),
+    }
+
+
+SEED_TUNING: dict[str, SampleTuning] = {
+    # Deng et al. 2025 (seed paper, sec. IV-B): h* = 0, -2, 0, 1 mm; alpha = 0.2, 0.3, 0.4, 0.2.
+    # The seed gives no k; 4 mm is ours.
+    "liver_phantom": SampleTuning(0.0, 0.2, 4.0),
+    "stomach_phantom": SampleTuning(-2.0, 0.3, 4.0),
+    "rump_steak": SampleTuning(0.0, 0.4, 4.0),
+    "lamb_liver": SampleTuning(1.0, 0.2, 4.0),
+}
+"""The seed's settings, kept beside ours (select with ``mixer.use_seed_tuning: true``)."""
+
+
+@dataclass
+class MixerConfig:
+    """Blend of visual servo and height compensation. ``samples`` maps sample id → tuning;
+    ``default`` is used for an unknown or empty sample id. ``beta_min`` = None clamps beta to
+    ``[alpha, 1]`` (pressing in, ``d < 0``, hands the most control to height compensation while
+    keeping the alpha floor); a number clamps to ``[beta_min, 1]`` instead.
+    ``descent_*`` limit the downward speed near contact: ``|v_z down| <= descent_min_m_s +
+    descent_gain_per_s * max(d, 0)``."""
+
+    samples: dict[str, SampleTuning] = field(default_factory=_twin_tuning)
+    default: SampleTuning = field(default_factory=SampleTuning)
+    use_seed_tuning: bool = False
+    beta_min: float | None = None
+    descent_min_m_s: float = 0.002
+    descent_gain_per_s: float = 1.5
+
+
+@dataclass
+class StageConfig:
+    """Stage machine. Approach ends when both features are within ``approach_tol_px`` of the
+    line start and ``|h - h*| <= height_band_mm`` for ``dwell_s``. The scan moves the image
+    target along the line so the tip's horizontal speed is the target's ``speed_mm_s``."""
+
+    approach_tol_px: float = 2.0
+    height_band_mm: float = 0.5
+    dwell_s: float = 0.3
+    approach_timeout_s: float = 30.0
+    scan_lead_soft_px: float = 6.0  # the target slows down when the tip lags more than this
+    scan_lead_max_px: float = 15.0  # ... and stops when it lags this much
+    scan_abort_err_px: float = 60.0  # tracking error that aborts a scan
+    scan_speed_kp: float = 0.5  # speed loop on the target's advance (per unit relative error)
+    scan_speed_ki_per_s: float = 0.5
+    scan_speed_filter_s: float = 0.3  # low-pass on the measured tip speed
+    scan_rate_min_scale: float = 0.3
+    scan_rate_max_scale: float = 3.0
+    end_tol_px: float = 3.0
+    end_timeout_s: float = 3.0
+    scan_stall_s: float = 5.0  # abort when the image target could not advance for this long
+    max_press_mm: float = 5.0  # abort when h < h* - this
+    retract_mm: float = 20.0
+    retract_speed_m_s: float = 0.01
+    retract_timeout_s: float = 5.0
+
+
+@dataclass
+class SafetyConfig:
+    """Input freshness (robot time) and robot_io presence.
+
+    Features/height older than ``hold_after_s`` → hold (zero twist); older than
+    ``abort_after_s`` → abort and retract. No RobotState for ``robot_lost_s`` of robot time (or
+    ``robot_lost_wall_s`` of wall time: the robot clock itself stopped), or robot_io's
+    liveliness token gone → stop commanding and abort (no retract possible).
+    """
+
+    hold_after_s: float = 0.2
+    abort_after_s: float = 1.0
+    robot_lost_s: float = 0.3
+    robot_lost_wall_s: float = 1.0
+    require_robot_liveliness: bool = True
+
+
+@dataclass
+class TargetLimits:
+    """Validation of incoming targets."""
+
+    min_length_px: float = 5.0
+    min_speed_mm_s: float = 0.5
+    max_speed_mm_s: float = 20.0
+    max_id_len: int = 64
+
+
+@dataclass
+class ServoConfig:
+    """Everything the servo service needs."""
+
+    jacobian: JacobianConfig = field(default_factory=JacobianConfig)
+    ibvs: IbvsConfig = field(default_factory=IbvsConfig)
+    height_pid: HeightPidConfig = field(default_factory=HeightPidConfig)
+    mixer: MixerConfig = field(default_factory=MixerConfig)
+    stages: StageConfig = field(default_factory=StageConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    targets: TargetLimits = field(default_factory=TargetLimits)
+    twist_hz: float = 30.0  # minimum twist rate while active (robot time); features drive it
+    status_hz: float = 10.0  # minimum status rate (robot time and wall time)
+    poll_s: float = 0.005  # wall-time wait for the next features before servicing other inputs

@@ -1,0 +1,404 @@
+"""The servo controller: stages, safety checks, IBVS, height compensation and the mixer, as pure
+logic on the robot clock (no bus; the service feeds it messages and publishes what it returns).
+
+Stages (``common.schemas.Stage``)::
+
+    idle ──target──► approach ──settled──► scan ──end of line──► retract ──► done
+      any active stage ──problem──► retract ──► aborted     (or straight to aborted when the
+                                                             robot cannot move: e-stop, robot lost)
+
+``retract`` (move straight up by ``retract_mm``) runs after a finished scan and after an abort;
+its status ``reason`` says why, and the terminal ``done``/``aborted`` is held (with the reason)
+until the next target, so a late observer still sees the outcome.
+
+Robot clock: the newest stamp seen on RobotState and Features. Wall time is used for one thing
+only: noticing that the robot clock itself stopped (robot_io gone), which only stops commanding.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.clock import RobotClock, age_s, ns_to_s
+from common.errors import DrsError
+from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
+
+from .config import SEED_TUNING, SampleTuning, ServoConfig
+from .ibvs import Ibvs, feature_error, feedforward
+from .jacobian import InverseJacobian
+from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
+
+log = logging.getLogger(__name__)
+
+ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
+ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
+
+
+@dataclass
+class Line:
+    """The active target line (pixels) and its scan speed."""
+
+    start: np.ndarray
+    end: np.ndarray
+    speed_mm_s: float
+    line_id: str
+    sample_id: str
+
+    @property
+    def length_px(self) -> float:
+        return float(np.linalg.norm(self.end - self.start))
+
+    @property
+    def direction(self) -> np.ndarray:
+        return (self.end - self.start) / self.length_px
+
+    def point(self, sigma_px: float) -> np.ndarray:
+        return self.start + self.direction * sigma_px
+
+
+@dataclass
+class ScanState:
+    """Progress of the scan: arc length of the image target along the line (px), the speed-loop
+    integral, the filtered measured tip speed (m/s), and when the end was reached."""
+
+    sigma_px: float = 0.0
+    speed_integral: float = 0.0
+    speed_m_s: float = 0.0
+    end_since_ns: int | None = None
+    rate_px_s: float = 0.0
+    advanced_ns: int | None = None  # last robot time the target moved
+
+
+class ServoController:
+    """Feed it with ``observe_*``/``submit_target``/``on_estop``; call :meth:`tick` whenever new
+    input arrived; read :meth:`status`. :meth:`tick` returns the tip velocity to command (m/s,
+    world), or None when servo must not command (idle, terminal, robot lost)."""
+
+    def __init__(self, cfg: ServoConfig, estimator: InverseJacobian,
+                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+        self.cfg = cfg
+        self.estimator = estimator
+        self.wall_clock = wall_clock
+        self.clock = RobotClock()
+        self.ibvs = Ibvs(cfg.ibvs)
+        self.hc = HeightCompensator(cfg.height_pid)
+        self.stage = Stage.IDLE
+        self.reason = ""
+        self.line: Line | None = None
+        self.rejected = 0
+        self.features: Features | None = None  # latest valid
+        self.height: Height | None = None  # latest valid
+        self.robot: RobotState | None = None
+        self.robot_wall_s: float | None = None
+        self.robot_alive = not cfg.safety.require_robot_liveliness
+        self._new_features = False
+        self._prev_feat_ns: int | None = None
+        self._stage_since_ns = 0
+        self._settled_since_ns: int | None = None
+        self._scan = ScanState()
+        self._retract_z0: float | None = None
+        self._outcome = Stage.DONE
+        self._last_cmd: np.ndarray | None = None
+        self._error = np.zeros(4)
+        self._d_mm = 0.0
+        self._beta = 1.0
+
+    # ------------------------------------------------------------------ inputs
+
+    def observe_robot_state(self, rs: RobotState) -> None:
+        """A RobotState (advances the robot clock; e-stop/protective stop abort the line)."""
+        self.clock.observe(rs.stamp_ns)
+        self.robot = rs
+        self.robot_wall_s = self.wall_clock()
+        if self.stage in ACTIVE:
+            if rs.estop or rs.mode == RobotMode.ESTOP:
+                self.abort("robot e-stop engaged", retract=False)
+            elif rs.mode == RobotMode.PROTECTIVE_STOP:
+                self.abort(f"robot protective stop ({', '.join(rs.faults) or 'no faults listed'})",
+                           retract=False)
+            elif rs.mode == RobotMode.HANDHELD:
+                self.abort("robot switched to hand-held mode", retract=False)
+
+    def observe_features(self, f: Features) -> None:
+        """Features from perception; only valid ones (both tip and light) are used for control."""
+        self.clock.observe(f.stamp_ns)
+        px = f.tip_px + f.light_px
+        usable = f.tip_valid and f.light_valid and len(px) == 4 and _finite(px)
+        if usable and (self.features is None or f.stamp_ns > self.features.stamp_ns):
+            self.features = f
+            self._new_features = True
+
+    def observe_height(self, h: Height) -> None:
+        """Contact height from perception (valid, finite ones are used)."""
+        if h.valid and math.isfinite(h.height_mm) and (self.height is None or h.stamp_ns >= self.height.stamp_ns):
+            self.height = h
+
+    def set_robot_alive(self, alive: bool) -> None:
+        """robot_io's liveliness token (ignored when not required by config)."""
+        self.robot_alive = alive or not self.cfg.safety.require_robot_liveliness
+
+    def on_estop(self, e: EStop) -> None:
+        """An e-stop on the bus: robot_io latches it; servo aborts at once and stops commanding."""
+        if e.engage and self.stage in ACTIVE:
+            self.abort(f"e-stop: {e.reason or 'no reason given'}", retract=False)
+
+    def submit_target(self, t: Target) -> str | None:
+        """Start a validated target. Returns None if accepted, else the reason it was refused
+        (busy, robot not available); the caller counts and reports refusals."""
+        if self.stage not in ACCEPTING:
+            return f"busy with line {self.line.line_id if self.line else ''!r} ({self.stage})"
+        problem = self._robot_problem() or self._robot_mode_problem()
+        if problem:
+            return problem
+        self.line = Line(np.asarray(t.start_px, float), np.asarray(t.end_px, float), t.speed_mm_s,
+                         t.line_id, t.sample_id)
+        self.features = None  # only features newer than the target count
+        self._scan = ScanState()
+        self._set_stage(Stage.APPROACH, "")
+        return None
+
+    # ------------------------------------------------------------------ helpers
+
+    def now_ns(self) -> int:
+        """The robot clock (ns)."""
+        return self.clock.now_ns()
+
+    def tuning(self) -> SampleTuning:
+        """Mixer settings of the sample being scanned (target's sample id, else robot's)."""
+        sample = (self.line.sample_id if self.line else "") or (self.robot.sample_id if self.robot else "")
+        m = self.cfg.mixer
+        table = SEED_TUNING if m.use_seed_tuning else m.samples
+        return table.get(sample, m.default)
+
+    def _set_stage(self, stage: str, reason: str) -> None:
+        if stage != self.stage:
+            log.info("stage %s -> %s %s", self.stage, stage, f"({reason})" if reason else "")
+        self.stage = stage
+        self.reason = reason
+        self._stage_since_ns = self.now_ns()
+        self._settled_since_ns = None
+        self._last_cmd = None
+        self.ibvs.reset()
+        self.hc.reset()
+        self._prev_feat_ns = None
+        if stage == Stage.SCAN:
+            self._scan = ScanState()
+        if stage == Stage.RETRACT:
+            self._retract_z0 = float(self.robot.tip_pos_m[2]) if self.robot else None
+
+    def abort(self, reason: str, retract: bool = True) -> None:
+        """Abort the active line; retract first if the robot can move."""
+        if self.stage not in ACTIVE:
+            return
+        log.warning("aborting line %s: %s", self.line.line_id if self.line else "", reason)
+        self._outcome = Stage.ABORTED
+        if retract and self.stage != Stage.RETRACT and self.robot is not None:
+            self._set_stage(Stage.RETRACT, reason)
+        else:
+            self._set_stage(Stage.ABORTED, reason)
+
+    def _finish(self, reason: str) -> None:
+        self._outcome = Stage.DONE
+        self._set_stage(Stage.RETRACT, reason)
+
+    def _robot_problem(self) -> str | None:
+        s = self.cfg.safety
+        if self.robot is None or self.robot_wall_s is None:
+            return "no robot state from robot_io"
+        if not self.robot_alive:
+            return "robot_io liveliness token gone"
+        wall_age = self.wall_clock() - self.robot_wall_s
+        if wall_age > s.robot_lost_wall_s:
+            return f"robot_io lost: no robot state for {wall_age:.2f} s (wall)"
+        robot_age = age_s(self.now_ns(), self.robot.stamp_ns)
+        if robot_age > s.robot_lost_s:
+            return f"robot_io lost: no robot state for {robot_age:.2f} s (robot time)"
+        return None
+
+    def _robot_mode_problem(self) -> str | None:
+        rs = self.robot
+        if rs is None:
+            return None
+        if rs.estop or rs.mode == RobotMode.ESTOP:
+            return "robot e-stop engaged (release it first)"
+        if rs.mode == RobotMode.PROTECTIVE_STOP:
+            return "robot in protective stop"
+        if rs.mode == RobotMode.HANDHELD:
+            return "robot in hand-held mode"
+        return None
+
+    def _input_age_s(self) -> tuple[float, str]:
+        """Age of the older of features and height (robot time) and which one it is."""
+        now = self.now_ns()
+        since = self._stage_since_ns
+        f_age = age_s(now, self.features.stamp_ns if self.features else since)
+        h_age = age_s(now, self.height.stamp_ns if self.height else since)
+        return (f_age, "features") if f_age >= h_age else (h_age, "height")
+
+    # ------------------------------------------------------------------ the step
+
+    def tick(self) -> tuple[np.ndarray | None, bool]:
+        """Advance the stage machine. Returns ``(velocity or None, fresh)``: ``fresh`` is True
+        when a new control output was computed from new features (publish it now); otherwise the
+        velocity is the held command (publish at the minimum twist rate)."""
+        new = self._new_features
+        self._new_features = False
+        if self.stage not in ACTIVE:
+            return None, False
+        problem = self._robot_problem()
+        if problem:
+            self.abort(problem, retract=False)
+            return None, False
+        if self.stage == Stage.RETRACT:
+            return self._retract(), True
+        age, what = self._input_age_s()
+        if age > self.cfg.safety.abort_after_s:
+            self.abort(f"{what} lost for {age:.2f} s")
+            return self._retract(), True
+        if age > self.cfg.safety.hold_after_s or self.features is None or self.height is None:
+            self._last_cmd = np.zeros(3)
+            self._prev_feat_ns = None  # no integration across a hold
+            return self._last_cmd, new
+        if not new and self._last_cmd is not None:
+            return self._last_cmd, False
+        try:
+            cmd = self._control()
+        except DrsError as exc:
+            self.abort(f"control failed: {exc}")
+            return self._retract(), True
+        if self.stage in (Stage.APPROACH, Stage.SCAN):
+            self._last_cmd = cmd
+            return cmd, True
+        return self._retract(), True
+
+    def _control(self) -> np.ndarray:
+        assert self.line is not None and self.features is not None and self.height is not None
+        f = self.features
+        dt = ns_to_s(f.stamp_ns - self._prev_feat_ns) if self._prev_feat_ns is not None else 0.0
+        self._prev_feat_ns = f.stamp_ns
+        s = np.array(f.tip_px + f.light_px, float)
+        tune = self.tuning()
+        j_inv = self.estimator.inverse(s)
+        if not np.all(np.isfinite(j_inv)):
+            raise DrsError("inverse Jacobian is not finite")
+        target, rate_px_s = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, 0.0)
+        e = feature_error(s, target)
+        self._error = e
+        a_vs = self.ibvs.action(j_inv, e, dt)
+        d = self.height.height_mm - tune.h_star_mm
+        self._d_mm = d
+        a_hc = self.hc.action(self.height.height_mm, tune.h_star_mm, dt)
+        beta = blend_weight(d, tune, self.cfg.mixer.beta_min)
+        self._beta = beta
+        v = mix(a_vs, a_hc, beta)
+        if rate_px_s > 0:
+            ff = feedforward(j_inv, self.line.direction * rate_px_s)
+            v = v + np.array([ff[0], ff[1], 0.0])  # along the surface; height comp. owns z
+        v = final_limit(limit_descent(v, d, self.cfg.mixer), self.cfg.ibvs.max_speed_m_s)
+        self._check_progress(e, d, tune)
+        return v
+
+    def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
+        """Advance the image target along the line so the tip moves at the set speed."""
+        assert self.line is not None and self.robot is not None
+        c = self.cfg.stages
+        sc = self._scan
+        line = self.line
+        v_set = line.speed_mm_s / 1000.0
+        vel = np.asarray(self.robot.tip_vel_m_s, float)
+        meas = float(np.hypot(vel[0], vel[1])) if vel.size >= 2 else 0.0
+        a = dt / (c.scan_speed_filter_s + dt) if dt > 0 else 0.0
+        sc.speed_m_s += a * (meas - sc.speed_m_s)
+        # metres per pixel of target motion along the line, from the current J⁺
+        m_per_px = float(np.linalg.norm(feedforward(j_inv, line.direction)[:2]))
+        if m_per_px <= 1e-9:
+            raise DrsError("inverse Jacobian gives no motion along the line")
+        rel_err = (v_set - sc.speed_m_s) / v_set
+        lo, hi = c.scan_rate_min_scale, c.scan_rate_max_scale
+        sc.speed_integral = float(np.clip(sc.speed_integral + rel_err * dt * c.scan_speed_ki_per_s, lo - 1, hi - 1))
+        scale = float(np.clip(1.0 + c.scan_speed_kp * rel_err + sc.speed_integral, lo, hi))
+        e = feature_error(s, line.point(sc.sigma_px))
+        lag = max(float(np.linalg.norm(e[:2])), float(np.linalg.norm(e[2:])))
+        span = max(c.scan_lead_max_px - c.scan_lead_soft_px, 1e-6)
+        lead = float(np.clip(1.0 - (lag - c.scan_lead_soft_px) / span, 0.0, 1.0))
+        rate = v_set / m_per_px * scale * lead
+        if sc.sigma_px >= line.length_px:
+            rate = 0.0
+        sc.sigma_px = min(line.length_px, sc.sigma_px + rate * dt)
+        sc.rate_px_s = rate
+        return line.point(sc.sigma_px), rate
+
+    def _check_progress(self, e: np.ndarray, d_mm: float, tune: SampleTuning) -> None:
+        """Stage transitions and in-stage safety after a control step."""
+        assert self.line is not None
+        c = self.cfg.stages
+        now = self.now_ns()
+        elapsed = age_s(now, self._stage_since_ns)
+        err_tip, err_light = float(np.linalg.norm(e[:2])), float(np.linalg.norm(e[2:]))
+        if d_mm < -c.max_press_mm:
+            self.abort(f"pressed in {-d_mm:.1f} mm below h* (limit {c.max_press_mm} mm)")
+            return
+        if self.stage == Stage.APPROACH:
+            settled = (max(err_tip, err_light) <= c.approach_tol_px and abs(d_mm) <= c.height_band_mm)
+            if not settled:
+                self._settled_since_ns = None
+            elif self._settled_since_ns is None:
+                self._settled_since_ns = now
+            if settled and age_s(now, self._settled_since_ns or now) >= c.dwell_s:
+                self._set_stage(Stage.SCAN, "")
+            elif elapsed > c.approach_timeout_s:
+                self.abort(f"approach timed out after {elapsed:.1f} s")
+            return
+        sc = self._scan
+        if max(err_tip, err_light) > c.scan_abort_err_px:
+            self.abort(f"scan tracking error {max(err_tip, err_light):.1f} px")
+            return
+        if sc.rate_px_s > 0 or sc.advanced_ns is None:
+            sc.advanced_ns = now
+        if sc.end_since_ns is None and age_s(now, sc.advanced_ns) > c.scan_stall_s:
+            self.abort(f"scan stalled for {age_s(now, sc.advanced_ns):.1f} s (tip not following)")
+            return
+        if sc.sigma_px >= self.line.length_px:
+            if sc.end_since_ns is None:
+                sc.end_since_ns = now
+            if err_tip <= c.end_tol_px:
+                self._finish("scan complete")
+            elif age_s(now, sc.end_since_ns) > c.end_timeout_s:
+                self._finish(f"scan complete (end error {err_tip:.1f} px)")
+
+    def _retract(self) -> np.ndarray | None:
+        c = self.cfg.stages
+        rs = self.robot
+        done = rs is None or self._retract_z0 is None
+        if not done:
+            risen = (float(rs.tip_pos_m[2]) - self._retract_z0) * 1000.0
+            done = risen >= c.retract_mm or age_s(self.now_ns(), self._stage_since_ns) > c.retract_timeout_s
+        if done:
+            self._set_stage(self._outcome, self.reason)
+            return None
+        return np.array([0.0, 0.0, c.retract_speed_m_s])
+
+    # ------------------------------------------------------------------ output
+
+    def progress(self) -> float:
+        """Fraction of the line scanned (0 before and during the approach, 1 at its end)."""
+        return float(self._scan.sigma_px / self.line.length_px) if self.line else 0.0
+
+    def status(self, seq: int) -> ServoStatus:
+        """The status message of this instant."""
+        return ServoStatus(
+            stamp_ns=self.now_ns(), seq=seq, stage=self.stage,
+            line_id=self.line.line_id if self.line else "", reason=self.reason,
+            error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
+            beta=float(self._beta), progress=self.progress(), rejected=self.rejected,
+        )
+
+
+def _finite(values: list[float]) -> bool:
+    return all(math.isfinite(v) for v in values)

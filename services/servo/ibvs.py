@@ -1,0 +1,58 @@
+"""Image-based visual servoing on the 4-D feature ``s = (u_tip, v_tip, u_light, v_light)``.
+
+Control law (seed, after Chaumette & Hutchinson): ``v = -lambda J⁺ e + J⁺ ṡ*`` with
+``e = s - s*`` (both features to the same target pixel) and ``ṡ*`` the target's image velocity
+(the scan's feed-forward). ``lambda`` follows an adaptive gain schedule on ``|e|``: high near
+zero error (fast final convergence), lower far away (no aggressive start), and the output is
+saturated by norm so the direction of motion is kept.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import IbvsConfig
+from .pid import Pid, PidGains, limit_norm
+
+
+def feature_error(s: np.ndarray, target_px: np.ndarray) -> np.ndarray:
+    """``e = s - s*``: tip and light centre, both to ``target_px`` (4,) px."""
+    t = np.asarray(target_px, float)
+    return np.asarray(s, float) - np.concatenate([t, t])
+
+
+def adaptive_gain(error_norm_px: float, cfg: IbvsConfig) -> float:
+    """``lambda(x) = (l0 - linf) exp(-slope0 x / (l0 - linf)) + linf`` (1/s) at ``x = |e|`` px."""
+    l0, linf, slope = cfg.gain_zero_per_s, cfg.gain_inf_per_s, cfg.gain_slope_per_s_px
+    span = l0 - linf
+    if span <= 0 or slope <= 0:
+        return l0
+    return span * math.exp(-slope * error_norm_px / span) + linf
+
+
+class Ibvs:
+    """The visual-servo action ``a_VS``: a PID on the Cartesian error ``J⁺ e`` (m) whose
+    proportional gain is the scheduled ``lambda``; plus the feed-forward ``J⁺ ṡ*``."""
+
+    def __init__(self, cfg: IbvsConfig) -> None:
+        self.cfg = cfg
+        self.pid = Pid(PidGains(kp=cfg.gain_inf_per_s, ki=cfg.ki_per_s2, kd=cfg.kd,
+                                integral_limit=cfg.integral_limit_m), dim=3)
+
+    def reset(self) -> None:
+        """Forget the PID state (stage change)."""
+        self.pid.reset()
+
+    def action(self, j_inv: np.ndarray, error_px: np.ndarray, dt_s: float) -> np.ndarray:
+        """Feedback part of ``a_VS`` (m/s, world, norm-limited to ``max_speed_m_s``)."""
+        cart_err_m = np.asarray(j_inv, float) @ np.asarray(error_px, float)
+        lam = adaptive_gain(float(np.linalg.norm(error_px)), self.cfg)
+        return limit_norm(-self.pid.update(cart_err_m, dt_s, kp=lam), self.cfg.max_speed_m_s)
+
+
+def feedforward(j_inv: np.ndarray, target_rate_px_s: np.ndarray) -> np.ndarray:
+    """``J⁺ ṡ*`` for a target moving at ``target_rate_px_s`` (2,) px/s (both features follow it)."""
+    r = np.asarray(target_rate_px_s, float)
+    return np.asarray(j_inv, float) @ np.concatenate([r, r])
