@@ -26,7 +26,7 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
-SERVICES = ("robot_io", "perception", "servo", "spectro")
+SERVICES = ("robot_io", "perception", "servo", "spectro", "recorder")
 
 
 class LaunchError(DrsError):
