@@ -23,7 +23,7 @@ from common.bus import Bus, BusConfig, open_bus
 from common.keys import Keys
 from common.mcap_log import McapLog
 from common.rate import StampRate
-from common.schemas import Image
+from common.schemas import Image, Target
 from common.service import service_main, stop_event_on_signals
 
 log = logging.getLogger(__name__)
@@ -79,6 +79,7 @@ class Recorder:
         self.data_boxes = [bus.subscribe(f"{keys.prefix}/{area}/**", capacity=8192)
                            for area in ("robot", "perception", "servo", "spectro", "sim")]
         self.image_rates: dict[str, StampRate] = {}
+        self.target_key = keys.target
 
     def poll(self) -> int:
         """Write everything waiting; return how many messages were written."""
@@ -95,6 +96,8 @@ class Recorder:
 
     def _decode(self, key: str, payload: bytes) -> object | None:
         try:
+            if key == self.target_key:  # people type targets as JSON
+                return codec.decode_text_or_msgpack(payload, Target)
             return codec.decode(payload)
         except codec.DecodeError as exc:
             self.decoder.reject(key, str(exc))

@@ -1,0 +1,55 @@
+"""A report from a synthetic session recording: figures exist and the metrics are the known ones."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from common.keys import Keys
+from common.mcap_log import McapLog
+from common.schemas import Features, Image, ServoStatus, SimTruth, Spectrum, Target
+from drs_scan.recorder import COMPRESSED_IMAGE_SCHEMA, compressed_image_json
+from drs_scan.report import write_report
+
+
+def _record(path) -> None:
+    k = Keys()
+    start, end = np.array([200.0, 240.0]), np.array([400.0, 240.0])
+    with McapLog(path) as rec:
+        img = Image.from_array(np.full((480, 640, 3), 90, np.uint8), stamp_ns=1, seq=0, camera="scene")
+        rec.write(k.camera_scene, "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA,
+                  compressed_image_json(img, 80), log_time_ns=1)
+        rec.write_message(k.target, Target(start.tolist(), end.tolist(), 5.0, "L1", "lamb_liver"), log_time_ns=1)
+        for i in range(1000):  # 10 s at 100 Hz: approach 2 s, scan 7 s, then done
+            t_ns = int(i * 1e7)
+            ts = t_ns / 1e9
+            stage = "approach" if ts < 2 else "scan" if ts < 9 else "done"
+            frac = min(max((ts - 2) / 7, 0), 1)
+            px = start + frac * (end - start) + [0, 1.0]
+            pos = [0.5 + frac * 0.035, 0.0, 0.1 - (0.0 if ts >= 2 else 0.01 * (2 - ts))]
+            rec.write_message(k.sim_truth, SimTruth(t_ns, i, px.tolist(), (px - [0, 2]).tolist(), pos, pos,
+                                                    0.1, 0.2, True, "lamb_liver"), log_time_ns=i)
+            if i % 10 == 0:
+                rec.write_message(k.servo_status, ServoStatus(t_ns, i, stage, "L1"), log_time_ns=i)
+            if i % 3 == 0:
+                rec.write_message(k.features, Features(t_ns, i, px.tolist(), px.tolist(), [1, 0, 0, 1],
+                                                       [1, 0, 0, 1], True, True), log_time_ns=i)
+            if stage == "scan" and i % 5 == 0:
+                wl = np.linspace(468, 720, 50)
+                rec.write_message(k.spectrum, Spectrum(t_ns, i, wl, 0.3 + 0.01 * np.sin(wl / 20), 0.3, "scan",
+                                                       "L1", pos, 20000, "sim"), log_time_ns=i)
+
+
+def test_report_from_recording(tmp_path) -> None:
+    _record(tmp_path / "s.mcap")
+    path = write_report(tmp_path / "s.mcap", tmp_path / "report", {"lamb_liver": 0.0})
+    text = path.read_text()
+    assert "Line `L1` on `lamb_liver`" in text and "in-contact success | yes" in text
+    for fig in ("uv_trajectory", "approach_3d", "features_time", "spectra"):
+        assert (tmp_path / "report" / f"L1_{fig}.png").stat().st_size > 10_000
+    metrics = json.loads((tmp_path / "report" / "metrics.json").read_text())
+    assert metrics["trials"] == 1 and metrics["success_rate"] == 1.0
+    assert abs(metrics["approach_time_s"]["median"] - 2.0) < 0.11
+    assert abs(metrics["track_err_px"]["tip"]["mean"] - 1.0) < 1e-6
+    assert abs(metrics["speed_mm_s"]["mean"] - 5.0) < 0.1
