@@ -24,27 +24,35 @@ class InverseJacobian(Protocol):
 
 
 def weighted_lls(s_dot: np.ndarray, v: np.ndarray, weights: np.ndarray | None = None,
-                 ridge: float = 1e-6) -> np.ndarray:
+                 rank: int = 3, ridge: float = 1e-9) -> np.ndarray:
     """Least-squares ``X`` (3, 4) minimising ``sum_i w_i |v_i - X ṡ_i|²`` (seed eq. 3, with the
     hard indicator ``z_ik`` relaxed to a weight).
 
-    ``ridge`` is relative to the mean feature-rate energy: the four feature rates span only a
-    3-D subspace (three Cartesian velocities), so ``sum w ṡ ṡᵀ`` is near-singular along the
-    fourth direction; the tiny ridge keeps the solve defined and sends that direction to ~0,
-    as the pseudo-inverse does.
+    ``rank`` = 3 (default) restricts ``X`` to the top-3 principal directions of the weighted
+    feature rates (principal-component regression). Reason: the four feature rates are driven
+    by three Cartesian velocities, so ``ṡ`` spans a 3-D subspace plus noise. Plain least squares
+    (``rank`` = 4, the seed's literal estimator) also fits the fourth, noise-only direction,
+    where its coefficient is ``cov(v, noise) / var(noise)``: pure chance, and large when the
+    noise is small. The pseudo-inverse of a rank-3 Jacobian maps that direction to 0, and so does
+    the rank-3 fit. ``ridge`` (relative to the mean eigenvalue) only keeps the solve defined.
     """
     S = np.asarray(s_dot, float)
     V = np.asarray(v, float)
     if S.ndim != 2 or S.shape[1] != 4 or V.shape != (S.shape[0], 3):
         raise ValidationError(f"LLS needs s_dot (N, 4) and v (N, 3), got {S.shape} and {V.shape}")
+    if rank not in (3, 4):
+        raise ValidationError(f"LLS rank must be 3 or 4, got {rank}")
     w = np.ones(len(S)) if weights is None else np.asarray(weights, float)
     if w.sum() <= 0:
         raise ValidationError("LLS weights sum to zero (empty cluster)")
     Sw = S * w[:, None]
-    A = Sw.T @ S  # (4, 4)
+    A = Sw.T @ S  # (4, 4) weighted scatter of the feature rates
     B = V.T @ Sw  # (3, 4)
-    lam = ridge * max(np.trace(A) / 4.0, 1e-12)
-    return np.linalg.solve(A + lam * np.eye(4), B.T).T
+    evals, evecs = np.linalg.eigh(A)
+    Q = evecs[:, -rank:]  # top principal directions
+    lam = ridge * max(float(evals.mean()), 1e-18)
+    inner = Q.T @ A @ Q + lam * np.eye(rank)
+    return B @ Q @ np.linalg.solve(inner, Q.T)
 
 
 def check_state(s: np.ndarray) -> np.ndarray:

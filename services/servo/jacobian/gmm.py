@@ -86,7 +86,7 @@ class GmmLls:
     @classmethod
     def fit(cls, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, *, n_clusters: int = 8,
             temperature: float = 1.0, blend: str = "softmax", seed: int = 0,
-            reg_covar_px2: float = 1.0) -> GmmLls:
+            reg_covar_px2: float = 1.0, rank: int = 3) -> GmmLls:
         """EM on ``s`` (N, 4), then responsibility-weighted LLS of ``v ≈ X_k ṡ`` per component."""
         from sklearn.mixture import GaussianMixture
 
@@ -97,7 +97,7 @@ class GmmLls:
                              random_state=seed, n_init=2, max_iter=300).fit(S)
         params = GaussianMixtureParams(gm.weights_, gm.means_, gm.covariances_)
         resp = params.posterior(S)
-        local = np.stack([weighted_lls(s_dot, v, resp[:, k]) for k in range(n_clusters)])
+        local = np.stack([weighted_lls(s_dot, v, resp[:, k], rank=rank) for k in range(n_clusters)])
         return cls(params, local, temperature, blend)
 
     def weights(self, s: np.ndarray) -> np.ndarray:
