@@ -1,0 +1,473 @@
+"""Perception commands: data sets from the twin, training, evaluation and the benchmark.
+
+- ``drs dataset generate``: scene and wrist data sets from the MuJoCo twin (in-process); labels
+  come from the twin's truth, which is why this lives here and not in ``services/perception``
+  (the service never sees truth);
+- ``drs train tip|tip_fine|light|height|spectral|all``: train from scratch, write
+  ``models/perception/<task>.pt`` and ``train_<task>.json``;
+- ``drs perception eval --json FILE``: metrics on the held-out samples;
+- ``drs bench perception --json FILE``: per-frame latency and sustained rate on 2 CPU threads
+  (and CUDA when present).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._bench_registry import add_bench, emit_json
+
+log = logging.getLogger(__name__)
+
+DEFAULT_DATA = "data/perception"
+DEFAULT_MODELS = "models/perception"
+TEST_SAMPLES = ["lamb_liver"]
+
+
+def _child_subparsers(sub: argparse._SubParsersAction, name: str, help_text: str,
+                      dest: str) -> argparse._SubParsersAction:
+    """The subparsers of top-level command ``name`` (created here, or reused if another module
+    registered ``name`` first)."""
+    parser = sub.choices.get(name)
+    if parser is None:
+        parser = sub.add_parser(name, help=help_text)
+    if parser._subparsers is not None:
+        for action in parser._subparsers._group_actions:
+            if isinstance(action, argparse._SubParsersAction):
+                return action
+    return parser.add_subparsers(dest=dest, required=True, metavar=dest.upper())
+
+
+def _command_line() -> str:
+    return "drs " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``dataset``, ``train``, ``perception`` and ``bench perception``."""
+    ds = _child_subparsers(sub, "dataset", "data sets from the digital twin", "dataset_command")
+    p = ds.add_parser("generate", help="scene and wrist data sets for perception, labelled from the twin")
+    p.add_argument("--out", default=DEFAULT_DATA)
+    p.add_argument("--n-scene", type=int, default=1200, help="scene frames in all (all splits)")
+    p.add_argument("--n-wrist", type=int, default=4000, help="wrist frames in all (all splits)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--test-samples", nargs="+", default=TEST_SAMPLES, help="held-out samples (test split)")
+    p.add_argument("--val-fraction", type=float, default=0.15)
+    p.add_argument("--test-fraction", type=float, default=0.2, help="share of frames on the held-out samples")
+    p.add_argument("--no-spectra", action="store_true", help="skip the spectra of the wrist frames")
+    p.set_defaults(func=cmd_generate)
+
+    tr = _child_subparsers(sub, "train", "train networks", "train_task")
+    for task in ("tip", "tip_fine", "light", "height", "spectral", "all"):
+        p = tr.add_parser(task, help=f"train the {task} network" if task != "all" else "train every network")
+        p.add_argument("--data", default=DEFAULT_DATA)
+        p.add_argument("--out", default=DEFAULT_MODELS)
+        p.add_argument("--epochs", type=int, default=None)
+        p.add_argument("--batch-size", type=int, default=None)
+        p.add_argument("--lr", type=float, default=None)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--device", default="cpu")
+        p.add_argument("--threads", type=int, default=2)
+        p.add_argument("--max-minutes", type=float, default=None, help="time budget per network")
+        p.add_argument("--profile", default="slim", choices=["slim", "full"])
+        p.add_argument("--width-mult", type=float, default=None)
+        p.add_argument("--limit", type=int, default=0, help="use at most this many training frames")
+        p.add_argument("--steps-per-epoch", type=int, default=0)
+        p.add_argument("--spec", action="append", default=[], metavar="FIELD=VALUE",
+                       help="override a field of the network spec (YAML value), e.g. input_hw=[96,128]")
+        p.set_defaults(func=cmd_train, task=task)
+
+    pc = _child_subparsers(sub, "perception", "perception tools", "perception_command")
+    p = pc.add_parser("eval", help="metrics of the trained networks on held-out data")
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--samples", nargs="*", default=None, help="samples to evaluate (default: the test split's)")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"])
+    p.add_argument("--data", default=DEFAULT_DATA)
+    p.add_argument("--models", default=DEFAULT_MODELS)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--limit", type=int, default=0, help="evaluate at most this many scene frames")
+    p.set_defaults(func=cmd_eval)
+
+    b = add_bench(sub, "perception", "perception latency and rate (all networks + filters)", cmd_bench)
+    b.add_argument("--models", default=DEFAULT_MODELS)
+    b.add_argument("--data", default=DEFAULT_DATA, help="frames to run on (synthetic if absent)")
+    b.add_argument("--frames", type=int, default=200)
+    b.add_argument("--threaded-s", type=float, default=5.0, help="seconds of the threaded 30 Hz run")
+    b.add_argument("--threads", type=int, default=2)
+
+
+# ---------------------------------------------------------------------------------- train / eval
+
+
+# Per-task defaults (epochs, batch, lr, minutes): sized for 2 shared CPU cores.
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    "tip": {"epochs": 60, "batch_size": 32, "lr": 2e-3, "max_minutes": 12.0},
+    "tip_fine": {"epochs": 60, "batch_size": 64, "lr": 2e-3, "max_minutes": 8.0},
+    "light": {"epochs": 40, "batch_size": 32, "lr": 2e-3, "max_minutes": 10.0},
+    "height": {"epochs": 60, "batch_size": 64, "lr": 2e-3, "max_minutes": 12.0},
+    "spectral": {"epochs": 60, "batch_size": 64, "lr": 2e-3, "max_minutes": 4.0},
+}
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """``drs train <task>``: train one network (or all) and write its checkpoint and report."""
+    import yaml
+
+    from common.errors import ConfigError
+    from services.perception.training import TrainConfig, train
+
+    overrides = {}
+    for item in args.spec:
+        if "=" not in item:
+            raise ConfigError(f"--spec {item!r} is not FIELD=VALUE")
+        k, v = item.split("=", 1)
+        overrides[k.strip()] = yaml.safe_load(v)
+    tasks = list(TASK_DEFAULTS) if args.task == "all" else [args.task]
+    for task in tasks:
+        d = TASK_DEFAULTS[task]
+        cfg = TrainConfig(
+            data_dir=args.data, out_dir=args.out, seed=args.seed, device=args.device, num_threads=args.threads,
+            epochs=args.epochs or d["epochs"], batch_size=args.batch_size or d["batch_size"], lr=args.lr or d["lr"],
+            max_minutes=args.max_minutes or d["max_minutes"], profile=args.profile, width_mult=args.width_mult,
+            limit=args.limit, steps_per_epoch=args.steps_per_epoch, command=_command_line(), overrides=overrides)
+        report = train(task, cfg)
+        path = Path(args.out) / f"train_{task}.json"
+        path.write_text(json.dumps(report, indent=2, sort_keys=True, default=float) + "\n")
+        last = report["history"][-1] if report["history"] else {}
+        print(f"{task}: {report['path']} ({report['size_bytes'] / 1e6:.2f} MB, {report['params']} params, "
+              f"{report['train_s']} s) best val {report['best_val_score']:.4f} last {last}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """``drs perception eval``: metrics on held-out data; prints (and writes) JSON."""
+    import torch
+
+    from services.perception.config import PerceptionConfig
+    from services.perception.evaluation import check_targets, evaluate
+    from services.perception.pipeline import Pipeline, set_threads
+
+    set_threads(args.threads)
+    torch.manual_seed(args.seed)
+    cfg = PerceptionConfig(device=args.device, models_dir=args.models, num_threads=args.threads)
+    pipe = Pipeline.from_config(cfg)
+    t0 = time.monotonic()
+    metrics = evaluate(pipe, models_dir=args.models, data_dir=args.data, split=args.split,
+                       samples=args.samples, limit=args.limit, device=args.device)
+    result = {"command": _command_line(), "seed": args.seed, "models": args.models, "data": args.data,
+              "eval_s": round(time.monotonic() - t0, 1), **metrics, "targets_met": check_targets(metrics)}
+    text = json.dumps(result, indent=2, sort_keys=True)
+    print(text)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+# ---------------------------------------------------------------------------------- benchmark
+
+
+def _bench_frames(data: str, n: int) -> tuple[list[np.ndarray], list[np.ndarray], str]:
+    """Scene and wrist frames from the test split of ``data`` (synthetic if there is none)."""
+    from common.errors import ConfigError
+    from services.perception import synthetic
+    from services.perception.dataset import load_scene, load_wrist
+
+    try:
+        scene, wrist = load_scene(data, "test"), load_wrist(data, "test")
+        k = min(n, len(scene))
+        return [scene.image(i) for i in range(k)], [wrist.images[i % len(wrist)] for i in range(k)], f"{data}/test"
+    except ConfigError as exc:
+        log.warning("no data set for the benchmark (%s): synthetic frames", exc)
+    rng = np.random.default_rng(0)
+    scenes = [synthetic.scene_frame(rng)["rgb"] for _ in range(min(n, 50))]
+    wrists = [synthetic.wrist_frame(rng, float(h), (120, 160)) for h in rng.uniform(-10, 40, len(scenes))]
+    return scenes, wrists, "synthetic"
+
+
+def _bench_device(device: str, args: argparse.Namespace, scenes: list[np.ndarray],
+                  wrists: list[np.ndarray]) -> dict[str, Any]:
+    """Latency of the full per-frame work (decode, networks, filters, publish) on ``device``."""
+    from common.bus import FakeBus, Received
+    from common.codec import encode
+    from common.keys import Keys
+    from common.schemas import Image
+    from services.perception.config import PerceptionConfig
+    from services.perception.pipeline import Pipeline
+    from services.perception.service import bootstrap
+
+    cfg = PerceptionConfig(device=device, models_dir=args.models, num_threads=args.threads)
+    keys = Keys()
+    pipe = Pipeline.from_config(cfg)
+    svc = bootstrap(cfg, bus=FakeBus(), models=pipe)
+    n = max(args.frames, 10)
+    period_ns = 33_333_333
+    lat = []
+    for i in range(n + 10):
+        stamp = (i + 1) * period_ns
+        s_img = Image.from_array(scenes[i % len(scenes)], stamp_ns=stamp, seq=i, camera="scene")
+        w_img = Image.from_array(wrists[i % len(wrists)], stamp_ns=stamp, seq=i, camera="wrist")
+        s_pay, w_pay = encode(s_img), encode(w_img)
+        t0 = time.perf_counter()
+        svc.handle_frame("scene", Received(keys.camera_scene, s_pay))
+        svc.handle_frame("wrist", Received(keys.camera_wrist, w_pay))
+        svc.infer_once()
+        if device.startswith("cuda"):
+            import torch
+
+            torch.cuda.synchronize()
+        if i >= 10:
+            lat.append(time.perf_counter() - t0)
+    lat_ms = np.asarray(lat) * 1000.0
+    stats = svc.stats()
+    threaded = _bench_threaded(cfg, pipe, scenes, wrists, args.threaded_s)
+    return {"fps": float(len(lat) / np.sum(lat)), "latency_ms_p50": float(np.percentile(lat_ms, 50)),
+            "latency_ms_p95": float(np.percentile(lat_ms, 95)), "latency_ms_max": float(lat_ms.max()),
+            "frames": len(lat), "tip_detections": stats.get("tip_detections", 0),
+            "light_detections": stats.get("light_detections", 0), **threaded}
+
+
+def _bench_threaded(cfg: Any, pipe: Any, scenes: list[np.ndarray], wrists: list[np.ndarray],
+                    seconds: float) -> dict[str, Any]:
+    """The threaded service fed at 30 Hz (wall-paced, stamps 33.3 ms apart): share of frames the
+    networks processed (the rest were published as predictions)."""
+    from common.bus import FakeBus
+    from common.keys import Keys
+    from common.rate import WallRate
+    from common.schemas import Image
+    from services.perception.service import bootstrap
+
+    if seconds <= 0:
+        return {}
+    keys = Keys()
+    bus = FakeBus()
+    outputs = bus.subscribe(keys.features, capacity=100000)
+    svc = bootstrap(cfg, bus=bus, models=pipe)
+    n = int(seconds * 30)
+    with svc:
+        rate = WallRate(30.0)
+        for i in range(n):
+            stamp = (i + 1) * 33_333_333
+            bus.publish(keys.camera_scene, Image.from_array(scenes[i % len(scenes)], stamp_ns=stamp, seq=i,
+                                                            camera="scene"))
+            bus.publish(keys.camera_wrist, Image.from_array(wrists[i % len(wrists)], stamp_ns=stamp, seq=i,
+                                                            camera="wrist"))
+            rate.sleep()
+        deadline = time.monotonic() + 2.0
+        while (svc.scene_slot.ready() or svc.wrist_slot.ready()) and time.monotonic() < deadline:
+            rate.sleep()
+    st = svc.stats()
+    measured, predicted = st.get("features_measured", 0), st.get("features_predicted", 0)
+    return {"threaded_input_hz": 30.0, "threaded_frames": n, "threaded_outputs": len(outputs.drain()),
+            "threaded_measured": measured, "threaded_predicted": predicted,
+            "threaded_measured_fraction": measured / max(1, n)}
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """``drs bench perception``: CPU (and CUDA) latency percentiles and rates as JSON."""
+    import torch
+
+    from services.perception.pipeline import set_threads
+
+    set_threads(args.threads)
+    scenes, wrists, source = _bench_frames(args.data, args.frames)
+    result: dict[str, Any] = {"bench": "perception", "frames_from": source, "torch_threads": torch.get_num_threads(),
+                              "command": _command_line()}
+    result.update({f"cpu_{k}": v for k, v in _bench_device("cpu", args, scenes, wrists).items()})
+    if torch.cuda.is_available():
+        result.update({f"cuda_{k}": v for k, v in _bench_device("cuda", args, scenes, wrists).items()})
+    emit_json(result, args.json)
+    return 0
+
+
+# ---------------------------------------------------------------------------------- data sets
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    """``drs dataset generate``: render and label the perception data sets."""
+    from services.perception.dataset import write_meta
+
+    t0 = time.monotonic()
+    gen = TwinDataGenerator(seed=args.seed, spectra=not args.no_spectra)
+    try:
+        plan = gen.plan(args.test_samples, args.n_scene, args.n_wrist, args.val_fraction, args.test_fraction)
+        counts = gen.run(args.out, plan)
+    finally:
+        gen.close()
+    write_meta(args.out, {"generator": "drs dataset generate", "command": _command_line(), "seed": args.seed,
+                          "samples": plan["samples"], "counts": counts, "twin": gen.describe(),
+                          "generate_s": round(time.monotonic() - t0, 1)})
+    print(f"drs: data set in {args.out}: {counts} ({time.monotonic() - t0:.0f} s)")
+    return 0
+
+
+class TwinDataGenerator:
+    """Renders labelled frames from the MuJoCo twin (in-process).
+
+    Scene frames: for each frame the twin is randomised (lighting, texture, camera jitter), a
+    sample is chosen, and the tip is placed straight down at a random point over it, from 4 mm
+    pressed in to 60 mm above the surface (half the frames within 8 mm of contact). Labels: tip
+    point and box, light mask.
+
+    Wrist frames follow the seed's protocol: episodes of vertical sweeps, probe straight down,
+    from 10 mm pressed in to 40 mm above the contact plane (half the heights within ±5 mm),
+    each frame labelled with the truth contact height and, from the spectro sim model, the
+    calibrated DRS spectrum at that height.
+    """
+
+    def __init__(self, seed: int, spectra: bool = True) -> None:
+        from services.robot_io.sim import MujocoTwin
+
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.twin = MujocoTwin()
+        self.twin.reset(seed=seed)
+        self.spectro = _SpectraModel(seed) if spectra else None
+
+    def close(self) -> None:
+        """Release the renderers."""
+        close = getattr(self.twin, "close", None)
+        if close is not None:
+            close()
+
+    def describe(self) -> dict[str, Any]:
+        """Settings worth recording in meta.json."""
+        return {"class": type(self.twin).__name__, "samples": list(self.twin.sample_ids),
+                "spectra": self.spectro is not None}
+
+    def plan(self, test_samples: list[str], n_scene: int, n_wrist: int, val_fraction: float,
+             test_fraction: float) -> dict[str, Any]:
+        """How many frames of each split, on which samples."""
+        from common.errors import ConfigError
+
+        all_ids = list(self.twin.sample_ids)
+        unknown = sorted(set(test_samples) - set(all_ids))
+        if unknown:
+            raise ConfigError(f"unknown test samples {unknown} (the twin has {all_ids})")
+        train_ids = [s for s in all_ids if s not in test_samples]
+        n_test_s, n_test_w = int(round(n_scene * test_fraction)), int(round(n_wrist * test_fraction))
+        n_val_s = int(round((n_scene - n_test_s) * val_fraction))
+        n_val_w = int(round((n_wrist - n_test_w) * val_fraction))
+        return {"samples": {"train": train_ids, "val": train_ids, "test": list(test_samples)},
+                "scene": {"train": n_scene - n_test_s - n_val_s, "val": n_val_s, "test": n_test_s},
+                "wrist": {"train": n_wrist - n_test_w - n_val_w, "val": n_val_w, "test": n_test_w}}
+
+    def run(self, out: str, plan: dict[str, Any]) -> dict[str, Any]:
+        """Render every split; returns the frame counts."""
+        counts: dict[str, Any] = {"scene": {}, "wrist": {}}
+        for split in ("train", "val", "test"):
+            counts["scene"][split] = self.scene_split(out, split, plan["samples"][split], plan["scene"][split])
+            counts["wrist"][split] = self.wrist_split(out, split, plan["samples"][split], plan["wrist"][split])
+        return counts
+
+    # -------------------------------------------------------------- scene
+
+    def _random_xy(self, sample: str, margin_m: float = 0.012) -> tuple[float, float]:
+        cx, cy, half = self._sample_square(sample)
+        lim = half - margin_m
+        return cx + float(self.rng.uniform(-lim, lim)), cy + float(self.rng.uniform(-lim, lim))
+
+    def _sample_square(self, sample: str) -> tuple[float, float, float]:
+        cfg = self.twin.cfg
+        sc = cfg.samples[sample]
+        return (cfg.platform_centre_m[0] + sc.offset_xy_m[0], cfg.platform_centre_m[1] + sc.offset_xy_m[1],
+                sc.size_m / 2)
+
+    def _place(self, sample: str, x: float, y: float, height_mm: float) -> None:
+        self.twin.set_sample(sample)
+        z = self.twin.surface_z_m(x, y) + height_mm / 1000.0
+        self.twin.place_tip(np.array([x, y, z]))
+
+    def scene_split(self, out: str, split: str, samples: list[str], n: int) -> int:
+        """Render ``n`` scene frames of ``samples`` into ``out/scene/<split>``."""
+        from tqdm import tqdm
+
+        from services.perception.dataset import SceneWriter
+
+        writer = SceneWriter(out, split)
+        for i in tqdm(range(n), desc=f"scene {split}"):
+            sample = samples[i % len(samples)]
+            self.twin.randomize(self.rng)
+            near = self.rng.random() < 0.5
+            h = float(self.rng.uniform(-4.0, 8.0) if near else self.rng.uniform(8.0, 60.0))
+            self._place(sample, *self._random_xy(sample), h)
+            rgb = self.twin.cameras["scene"].grab()
+            truth = self.twin.truth()
+            box = self.twin.tip_box_px()
+            tip = np.asarray(truth.tip_px, float)
+            visible = bool(0 <= tip[0] < rgb.shape[1] and 0 <= tip[1] < rgb.shape[0])
+            writer.add(rgb, tip_px=tip, tip_box_px=np.asarray(box, float), tip_visible=visible,
+                       mask=self.twin.scene_light_mask(), sample=sample)
+        return writer.close(rgb.shape[:2] if n else (480, 640))
+
+    # -------------------------------------------------------------- wrist
+
+    def wrist_split(self, out: str, split: str, samples: list[str], n: int) -> int:
+        """Render ``n`` wrist frames in vertical-sweep episodes into ``out/wrist/<split>.npz``."""
+        from tqdm import tqdm
+
+        from services.perception.dataset import WristSet, save_wrist
+
+        per_episode = 40
+        images, heights, names, spectra = [], [], [], []
+        bar = tqdm(total=n, desc=f"wrist {split}")
+        ep = 0
+        while len(images) < n:
+            sample = samples[ep % len(samples)]
+            self.twin.randomize(self.rng)
+            x, y = self._random_xy(sample)
+            k = min(per_episode, n - len(images))
+            hs = np.where(self.rng.random(k) < 0.5, self.rng.uniform(-5.0, 5.0, k), self.rng.uniform(-10.0, 40.0, k))
+            hs = np.sort(hs) if ep % 2 == 0 else np.sort(hs)[::-1]  # upward and downward sweeps
+            for h in hs:
+                self._place(sample, x, y, float(h))
+                grey = self.twin.cameras["wrist"].grab()
+                truth = self.twin.truth()
+                images.append(grey if grey.ndim == 2 else grey[..., 0])
+                heights.append(truth.contact_height_mm)
+                names.append(sample)
+                if self.spectro is not None:
+                    spectra.append(self.spectro.spectrum(sample, truth, (x, y), self._sample_square(sample)))
+                bar.update(1)
+            ep += 1
+        bar.close()
+        wl = self.spectro.wavelength_nm if self.spectro is not None else None
+        ws = WristSet(np.stack(images), np.asarray(heights), np.asarray(names),
+                      np.stack(spectra) if spectra else None, wl)
+        save_wrist(out, split, ws)
+        return len(images)
+
+
+class _SpectraModel:
+    """Calibrated spectra from the spectro service's simulated spectrometer (dark and white
+    references taken once, then ``mu_drs`` processed as the seed does)."""
+
+    def __init__(self, seed: int) -> None:
+        from services.spectro.config import SimSpectrometerConfig
+        from services.spectro.processing import SpectralProcessor
+        from services.spectro.sim import SimSpectrometer
+
+        self.sim = SimSpectrometer(SimSpectrometerConfig(seed=seed))
+        self.proc = SpectralProcessor(self.sim.info.wavelength_nm)
+        with self.sim.reference_conditions("dark"):
+            self.dark = self.sim.read_counts()
+        with self.sim.reference_conditions("white"):
+            self.white = self.sim.read_counts()
+        self.wavelength_nm = np.asarray(self.proc.process(self.white, self.dark, self.white).wavelength_nm)
+
+    def spectrum(self, sample: str, truth: Any, xy_m: tuple[float, float],
+                 square: tuple[float, float, float]) -> np.ndarray:
+        """``mu_drs`` at the truth contact state (surface point relative to the sample centre)."""
+        xy_mm = ((xy_m[0] - square[0]) * 1000.0, (xy_m[1] - square[1]) * 1000.0)
+        self.sim.set_contact(sample, float(truth.contact_height_mm), float(truth.contact_force_n), xy_mm)
+        raw = self.sim.read_counts()
+        return np.asarray(self.proc.process(raw, self.dark, self.white).mu_drs, np.float32).reshape(-1)

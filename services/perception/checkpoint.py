@@ -1,0 +1,84 @@
+"""Build, save and load the perception networks.
+
+A checkpoint is a ``torch.save`` of a plain dict ``{"kind", "spec", "state_dict", "meta"}``
+(loaded with ``weights_only=True``: no pickled code). ``spec`` is the dataclass spec of
+:mod:`.config` as a mapping, so a checkpoint rebuilds its own network whatever the defaults.
+Files in ``models_dir``: ``tip.pt`` (coarse), ``tip_fine.pt``, ``light.pt``, ``height.pt``,
+``spectral.pt``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from common.config import from_dict
+from common.errors import ConfigError
+
+from .config import HeightSpec, LightSpec, SpectralSpec, TipSpec
+from .nets import TipDetector, UNetResNet34, resnet1d_spectral, resnet50_height
+
+log = logging.getLogger(__name__)
+
+SPEC_TYPES: dict[str, type] = {
+    "tip": TipSpec,
+    "tip_fine": TipSpec,
+    "light": LightSpec,
+    "height": HeightSpec,
+    "spectral": SpectralSpec,
+}
+
+
+def build(kind: str, spec: Any) -> nn.Module:
+    """A freshly initialised network of ``kind`` for ``spec``."""
+    if kind in ("tip", "tip_fine"):
+        return TipDetector(width_mult=spec.width_mult, depth_mult=spec.depth_mult, head_stride=spec.head_stride)
+    if kind == "light":
+        return UNetResNet34(width_mult=spec.width_mult)
+    if kind == "height":
+        return resnet50_height(spec.width_mult)
+    if kind == "spectral":
+        return resnet1d_spectral(spec.width_mult)
+    raise ConfigError(f"unknown network kind {kind!r} (one of {sorted(SPEC_TYPES)})")
+
+
+def path_for(models_dir: str | Path, kind: str) -> Path:
+    """Where the checkpoint of ``kind`` lives in ``models_dir``."""
+    return Path(models_dir) / f"{kind}.pt"
+
+
+def save(path: str | Path, kind: str, spec: Any, model: nn.Module, meta: dict[str, Any] | None = None,
+         *, half: bool = True) -> None:
+    """Write a checkpoint on CPU; ``half`` stores floating-point tensors as float16 (half the
+    size; :func:`load` casts them back into the float32 network)."""
+    state = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu())
+             for k, v in model.state_dict().items()}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"kind": kind, "spec": dataclasses.asdict(spec), "state_dict": state, "meta": meta or {}}, path)
+
+
+def load(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Any, dict[str, Any]]:
+    """Load a checkpoint: (network in eval mode on ``device``, its spec, its meta)."""
+    p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"model checkpoint {p} does not exist (train it with `drs train`)")
+    try:
+        ckpt = torch.load(p, map_location=device, weights_only=True)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise ConfigError(f"{p}: not a readable checkpoint: {exc}") from exc
+    kind = ckpt.get("kind")
+    if kind not in SPEC_TYPES:
+        raise ConfigError(f"{p}: unknown network kind {kind!r}")
+    spec = from_dict(SPEC_TYPES[kind], ckpt["spec"])
+    model = build(kind, spec)
+    try:
+        model.load_state_dict(ckpt["state_dict"])
+    except RuntimeError as exc:
+        raise ConfigError(f"{p}: weights do not fit the {kind} network of its spec: {exc}") from exc
+    model.to(device).eval()
+    return model, spec, dict(ckpt.get("meta", {}))

@@ -1,0 +1,121 @@
+"""Typed configuration of perception: the network specs (one width setting scales each network
+from the slim CPU build to the full GPU build) and the service settings (``deploy/perception.yaml``).
+
+Pixel coordinates are ``(u, v)`` in the 640×480 scene image (u right, v down); sizes are
+``[height, width]`` in pixels unless named otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class TipSpec:
+    """Tip detector (YOLO-v5 style). The coarse stage sees the whole frame resized to
+    ``input_hw``; the fine stage (``refine``) sees a full-resolution ``fine_crop_px`` square
+    around the coarse point and sets the sub-pixel tip."""
+
+    width_mult: float = 0.125
+    depth_mult: float = 0.33
+    head_stride: int = 4
+    input_hw: list[int] = field(default_factory=lambda: [120, 160])
+    refine: bool = True
+    fine_crop_px: int = 64
+
+
+@dataclass
+class LightSpec:
+    """UNet/ResNet-34 light segmenter on a full-resolution crop of ``crop_hw`` placed with its
+    centre at the tip plus ``crop_offset_px`` (u, v)."""
+
+    width_mult: float = 0.125
+    crop_hw: list[int] = field(default_factory=lambda: [96, 96])
+    crop_offset_px: list[float] = field(default_factory=lambda: [0.0, 0.0])
+
+
+@dataclass
+class HeightSpec:
+    """ResNet-50 height regressor on the wrist image resized to ``input_hw``; output ×
+    ``scale_mm`` + ``offset_mm`` is the contact height in mm."""
+
+    width_mult: float = 0.125
+    input_hw: list[int] = field(default_factory=lambda: [64, 64])
+    scale_mm: float = 10.0
+    offset_mm: float = 0.0
+
+
+@dataclass
+class SpectralSpec:
+    """1-D ResNet baseline: spectrum resampled to ``n_bins`` on ``[wl_min_nm, wl_max_nm]``."""
+
+    width_mult: float = 0.25
+    n_bins: int = 128
+    wl_min_nm: float = 468.0
+    wl_max_nm: float = 720.0
+    scale_mm: float = 10.0
+    offset_mm: float = 0.0
+
+
+@dataclass
+class ModelSpecs:
+    """Every network's spec. :data:`PROFILES` holds the slim (default, 2 CPU cores) and full
+    (GPU) settings; a trained checkpoint carries its own spec."""
+
+    tip: TipSpec = field(default_factory=TipSpec)
+    light: LightSpec = field(default_factory=LightSpec)
+    height: HeightSpec = field(default_factory=HeightSpec)
+    spectral: SpectralSpec = field(default_factory=SpectralSpec)
+
+
+def full_profile() -> ModelSpecs:
+    """The seed-sized networks (width 1: ResNet-34/50 with 64…512 planes), for a GPU host."""
+    return ModelSpecs(
+        tip=TipSpec(width_mult=0.5, depth_mult=0.33, head_stride=4, input_hw=[480, 640], refine=False),
+        light=LightSpec(width_mult=1.0, crop_hw=[256, 256]),
+        height=HeightSpec(width_mult=1.0, input_hw=[128, 128]),
+        spectral=SpectralSpec(width_mult=1.0, n_bins=256),
+    )
+
+
+PROFILES = {"slim": ModelSpecs, "full": full_profile}
+
+
+@dataclass
+class KalmanConfig:
+    """Constant-velocity Kalman filters (dt from image stamps).
+
+    ``accel_*`` is the white-noise acceleration density (px/s² or mm/s²) driving the process
+    noise; ``meas_sigma_*`` the measurement standard deviation; ``gate_sigma`` the Mahalanobis
+    gate (0 = off) beyond which a measurement is rejected, ``reinit_after`` rejections in a row
+    restart the filter at the new measurement.
+    """
+
+    accel_px_s2: float = 400.0
+    meas_sigma_tip_px: float = 0.8
+    meas_sigma_light_px: float = 0.8
+    accel_mm_s2: float = 50.0
+    meas_sigma_height_mm: float = 0.05
+    init_vel_sigma_px_s: float = 50.0
+    init_vel_sigma_mm_s: float = 10.0
+    gate_sigma: float = 6.0
+    reinit_after: int = 3
+
+
+@dataclass
+class PerceptionConfig:
+    """The perception service (``deploy/perception.yaml``)."""
+
+    device: str = "cpu"
+    num_threads: int = 2
+    models_dir: str = "models/perception"
+    publish_hz: float = 30.0
+    lost_timeout_s: float = 0.3
+    tip_conf_threshold: float = 0.5
+    light_threshold: float = 0.5
+    light_min_area_px: float = 12.0
+    light_open_px: int = 3
+    scene_width: int = 640
+    scene_height: int = 480
+    kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    stats_period_s: float = 10.0

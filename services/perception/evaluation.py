@@ -1,0 +1,127 @@
+"""Metrics of the perception networks on held-out data (``drs perception eval``).
+
+Scene frames go through the same :class:`~.pipeline.Pipeline` as the service (coarse + fine
+tip, light crop, post-processing), one frame at a time, with no filter and no hint:
+
+- ``tip_err_px_*``: distance from the detected tip to the labelled tip (frames with a visible
+  tip; a miss counts as ``miss`` and is left out of the error statistics);
+- ``light_dice`` / ``light_jaccard``: mean over frames of the post-processed mask pasted into the
+  full frame against the labelled mask;
+- ``light_centre_err_px_*``: distance between the centre of mass of the detected light area and
+  that of the labelled mask.
+
+Wrist frames: ``height_mae_mm`` within ±5 mm of contact and ``height_mae_mm_full`` over the
+whole range (−10…+40 mm); ``height_mae_mm_spectral`` (and ``_full``) for the 1-D ResNet on the
+spectra recorded with the same frames.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from . import checkpoint
+from .dataset import load_scene, load_wrist, read_meta
+from .pipeline import Pipeline
+from .spectral import SpectralBaseline
+from .training import dice_jaccard, height_metrics
+
+log = logging.getLogger(__name__)
+
+
+def _stats(prefix: str, err: np.ndarray) -> dict[str, float]:
+    if err.size == 0:
+        return {f"{prefix}_median": float("nan"), f"{prefix}_p90": float("nan"), f"{prefix}_mean": float("nan")}
+    return {f"{prefix}_median": float(np.median(err)), f"{prefix}_p90": float(np.percentile(err, 90)),
+            f"{prefix}_mean": float(np.mean(err))}
+
+
+def evaluate_scene(pipe: Pipeline, data_dir: str | Path, split: str, samples: list[str] | None,
+                   limit: int = 0) -> dict[str, Any]:
+    """Tip and light metrics over the scene frames of ``split`` (and ``samples``)."""
+    scene = load_scene(data_dir, split)
+    idx = scene.select(samples)
+    if limit:
+        idx = idx[:limit]
+    tip_err, light_err, dices, jacs, misses, light_misses = [], [], [], [], 0, 0
+    for i in tqdm(idx, desc=f"eval scene {split}", leave=False):
+        rgb = scene.image(int(i))
+        res = pipe.scene(rgb)
+        if scene.tip_visible[i]:
+            if res.tip_px is None:
+                misses += 1
+            else:
+                tip_err.append(float(np.hypot(*(np.asarray(res.tip_px) - scene.tip_px[i]))))
+        d, j = dice_jaccard(res.full_mask(*rgb.shape[:2]), scene.masks[i])
+        dices.append(d)
+        jacs.append(j)
+        if scene.light_area_px[i] > 0:
+            if res.light_px is None:
+                light_misses += 1
+            else:
+                light_err.append(float(np.hypot(*(np.asarray(res.light_px) - scene.light_px[i]))))
+    return {"scene_frames": int(len(idx)), "tip_misses": misses, "light_misses": light_misses,
+            **_stats("tip_err_px", np.asarray(tip_err)), **_stats("light_centre_err_px", np.asarray(light_err)),
+            "light_dice": float(np.mean(dices)) if dices else float("nan"),
+            "light_jaccard": float(np.mean(jacs)) if jacs else float("nan")}
+
+
+def evaluate_wrist(pipe: Pipeline, models_dir: str | Path, data_dir: str | Path, split: str,
+                   samples: list[str] | None, device: str = "cpu") -> dict[str, Any]:
+    """Height metrics of the image regressor and of the spectral baseline (if trained)."""
+    ws = load_wrist(data_dir, split)
+    idx = ws.select(samples)
+    pred = np.asarray([pipe.wrist(ws.images[i]) for i in tqdm(idx, desc=f"eval wrist {split}", leave=False)])
+    m = height_metrics(pred, ws.height_mm[idx])
+    out: dict[str, Any] = {"wrist_frames": int(len(idx)), "height_mae_mm": m["mae_mm_near"],
+                           "height_mae_mm_full": m["mae_mm"],
+                           "height_err_mm_p90_near": _near_p90(pred, ws.height_mm[idx])}
+    spath = checkpoint.path_for(models_dir, "spectral")
+    if ws.spectra is not None and ws.wavelength_nm is not None and spath.exists():
+        base = SpectralBaseline.load(spath, device)
+        sp = base.predict_mm(ws.wavelength_nm, ws.spectra[idx])
+        ms = height_metrics(sp, ws.height_mm[idx])
+        out.update({"height_mae_mm_spectral": ms["mae_mm_near"], "height_mae_mm_spectral_full": ms["mae_mm"]})
+    else:
+        log.warning("spectral baseline not evaluated (no spectra in the data set or no %s)", spath)
+    return out
+
+
+def _near_p90(pred: np.ndarray, truth: np.ndarray, band_mm: float = 5.0) -> float:
+    near = np.abs(truth) <= band_mm
+    return float(np.percentile(np.abs(pred - truth)[near], 90)) if near.any() else float("nan")
+
+
+def evaluate(pipe: Pipeline, *, models_dir: str | Path, data_dir: str | Path, split: str = "test",
+             samples: list[str] | None = None, limit: int = 0, device: str = "cpu") -> dict[str, Any]:
+    """All metrics on ``split`` of ``data_dir`` (default: the held-out test samples)."""
+    meta = read_meta(data_dir)
+    result: dict[str, Any] = {"split": split, "samples": samples or meta.get("samples", {}).get(split, "all")}
+    result.update(evaluate_scene(pipe, data_dir, split, samples, limit))
+    result.update(evaluate_wrist(pipe, models_dir, data_dir, split, samples, device))
+    return result
+
+
+TARGETS = {
+    "light_dice": (">=", 0.95),
+    "light_jaccard": (">=", 0.90),
+    "light_centre_err_px_median": ("<=", 1.5),
+    "tip_err_px_median": ("<=", 1.5),
+    "tip_err_px_p90": ("<=", 3.0),
+    "height_mae_mm": ("<=", 0.06),
+}
+"""The acceptance targets of the perception issue (metric → (comparison, bound))."""
+
+
+def check_targets(metrics: dict[str, Any]) -> dict[str, bool]:
+    """Which targets of :data:`TARGETS` the metrics meet."""
+    out = {}
+    for k, (op, bound) in TARGETS.items():
+        v = metrics.get(k)
+        ok = v is not None and np.isfinite(v) and (v >= bound if op == ">=" else v <= bound)
+        out[k] = bool(ok)
+    return out

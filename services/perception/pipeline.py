@@ -1,0 +1,284 @@
+"""From pixels to measurements: the networks and their pre/post-processing, without any bus.
+
+Scene frame (640×480 RGB) → tip detector on the frame resized to the coarse input (box,
+confidence, point) → fine tip stage on a full-resolution square around it (sub-pixel point) →
+light UNet on a full-resolution crop around the tip → threshold, morphological opening,
+largest connected component, centre of mass (light centre, area). Wrist frame (grey) →
+ResNet-50 → contact height in mm. All pixel results are ``(u, v)`` in the full scene image.
+
+:class:`Pipeline` implements :class:`Estimator`, the interface the service runs; tests give the
+service a fake :class:`Estimator` instead.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from common.errors import ConfigError
+
+from . import checkpoint
+from .config import HeightSpec, LightSpec, PerceptionConfig, TipSpec
+from .nets.tip import decode
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SceneResult:
+    """What one scene frame shows. ``tip_px``/``light_px`` are None when not detected.
+
+    ``light_mask`` is the post-processed mask (bool, crop-sized) whose top-left corner is at
+    ``crop_xy`` in the frame; ``tip_box_px`` is (u1, v1, u2, v2).
+    """
+
+    tip_conf: float
+    tip_px: tuple[float, float] | None
+    tip_box_px: tuple[float, float, float, float] | None
+    light_px: tuple[float, float] | None
+    light_area_px: float
+    light_mask: np.ndarray | None = None
+    crop_xy: tuple[int, int] = (0, 0)
+
+    def full_mask(self, height: int, width: int) -> np.ndarray:
+        """The light mask pasted into a full frame of ``height``×``width`` (bool)."""
+        out = np.zeros((height, width), bool)
+        if self.light_mask is not None:
+            x0, y0 = self.crop_xy
+            h, w = self.light_mask.shape
+            out[y0 : y0 + h, x0 : x0 + w] = self.light_mask[: height - y0, : width - x0]
+        return out
+
+
+class Estimator(Protocol):
+    """What the service needs from the networks (pixels in, measurements out)."""
+
+    def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None) -> SceneResult:
+        """Detect the tip and the light centre in an (H, W, 3) uint8 RGB frame."""
+
+    def wrist(self, grey: np.ndarray) -> float:
+        """Contact height (mm, 0 = standard contact, negative = pressed in) from a grey frame."""
+
+
+def to_tensor(img: np.ndarray, device: str | torch.device = "cpu") -> torch.Tensor:
+    """uint8 (H, W) or (H, W, C) image → float (1, C, H, W) in [0, 1]."""
+    arr = img[..., None] if img.ndim == 2 else img
+    t = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)
+    return t.to(device=device, dtype=torch.float32).div_(255.0)
+
+
+def crop_origin(centre_uv: tuple[float, float], size_hw: tuple[int, int], image_hw: tuple[int, int]) -> tuple[int, int]:
+    """Top-left (x0, y0) of a ``size_hw`` crop centred at ``centre_uv``, shifted to lie inside
+    an image of ``image_hw`` (crops larger than the image start at 0)."""
+    h, w = size_hw
+    ih, iw = image_hw
+    x0 = int(round(centre_uv[0] - w / 2))
+    y0 = int(round(centre_uv[1] - h / 2))
+    return min(max(0, x0), max(0, iw - w)), min(max(0, y0), max(0, ih - h))
+
+
+def take_crop(img: np.ndarray, origin: tuple[int, int], size_hw: tuple[int, int]) -> np.ndarray:
+    """The ``size_hw`` crop at ``origin`` (zero-padded where it leaves the image)."""
+    x0, y0 = origin
+    h, w = size_hw
+    crop = img[y0 : y0 + h, x0 : x0 + w]
+    if crop.shape[0] == h and crop.shape[1] == w:
+        return crop
+    out = np.zeros((h, w) + img.shape[2:], img.dtype)
+    out[: crop.shape[0], : crop.shape[1]] = crop
+    return out
+
+
+def largest_blob(
+    prob: np.ndarray, threshold: float, open_px: int, min_area_px: float
+) -> tuple[tuple[float, float] | None, float, np.ndarray]:
+    """Post-process a probability map: threshold, morphological opening with an elliptical
+    ``open_px`` kernel, keep the largest 8-connected component. Returns its centre of mass
+    (x, y) in map pixels (None if smaller than ``min_area_px``), its area and its mask."""
+    mask = (prob >= threshold).astype(np.uint8)
+    if open_px > 1:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (open_px, open_px))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return None, 0.0, np.zeros(prob.shape, bool)
+    best = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    area = float(stats[best, cv2.CC_STAT_AREA])
+    blob = labels == best
+    if area < min_area_px:
+        return None, area, blob
+    cx, cy = centroids[best]
+    return (float(cx), float(cy)), area, blob
+
+
+@dataclass
+class Networks:
+    """The loaded networks with their specs (``tip_fine`` optional)."""
+
+    tip: nn.Module
+    tip_spec: TipSpec
+    light: nn.Module
+    light_spec: LightSpec
+    height: nn.Module
+    height_spec: HeightSpec
+    tip_fine: nn.Module | None = None
+
+
+def load_networks(models_dir: str | Path, device: str = "cpu") -> Networks:
+    """Load ``tip``, ``light``, ``height`` (and ``tip_fine`` if its spec asks) from ``models_dir``."""
+    tip, tip_spec, _ = checkpoint.load(checkpoint.path_for(models_dir, "tip"), device)
+    light, light_spec, _ = checkpoint.load(checkpoint.path_for(models_dir, "light"), device)
+    height, height_spec, _ = checkpoint.load(checkpoint.path_for(models_dir, "height"), device)
+    fine = None
+    if tip_spec.refine:
+        fine_path = checkpoint.path_for(models_dir, "tip_fine")
+        if fine_path.exists():
+            fine, _, _ = checkpoint.load(fine_path, device)
+        else:
+            log.warning("%s missing: tip from the coarse stage only", fine_path)
+    return Networks(tip, tip_spec, light, light_spec, height, height_spec, fine)
+
+
+class Pipeline:
+    """The torch :class:`Estimator`: runs the networks of :class:`Networks` on one frame at a time."""
+
+    def __init__(
+        self,
+        nets: Networks,
+        *,
+        device: str = "cpu",
+        tip_conf_threshold: float = 0.5,
+        light_threshold: float = 0.5,
+        light_open_px: int = 3,
+        light_min_area_px: float = 12.0,
+    ) -> None:
+        self.nets = nets
+        self.device = torch.device(device)
+        self.tip_conf_threshold = tip_conf_threshold
+        self.light_threshold = light_threshold
+        self.light_open_px = light_open_px
+        self.light_min_area_px = light_min_area_px
+
+    @classmethod
+    def from_config(cls, cfg: PerceptionConfig) -> Pipeline:
+        """Load the networks named by ``cfg`` onto ``cfg.device``."""
+        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+            raise ConfigError(f"device {cfg.device!r} requested but CUDA is not available")
+        nets = load_networks(cfg.models_dir, cfg.device)
+        return cls(
+            nets,
+            device=cfg.device,
+            tip_conf_threshold=cfg.tip_conf_threshold,
+            light_threshold=cfg.light_threshold,
+            light_open_px=cfg.light_open_px,
+            light_min_area_px=cfg.light_min_area_px,
+        )
+
+    @torch.inference_mode()
+    def detect_tip(self, rgb: np.ndarray) -> tuple[float, tuple[float, float], tuple[float, float, float, float]]:
+        """Coarse + fine tip detection: (confidence, point (u, v), box) in frame pixels."""
+        spec = self.nets.tip_spec
+        ih, iw = rgb.shape[:2]
+        h, w = spec.input_hw
+        small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+        det = decode(self.nets.tip(to_tensor(small, self.device)), spec.head_stride)[0]
+        sx, sy = iw / w, ih / h
+        point = (det.point[0] * sx, det.point[1] * sy)
+        box = (det.box[0] * sx, det.box[1] * sy, det.box[2] * sx, det.box[3] * sy)
+        if self.nets.tip_fine is not None and det.conf >= self.tip_conf_threshold:
+            point = self._refine_tip(rgb, point, spec)
+        return det.conf, point, box
+
+    def _refine_tip(self, rgb: np.ndarray, point: tuple[float, float], spec: TipSpec) -> tuple[float, float]:
+        size = (spec.fine_crop_px, spec.fine_crop_px)
+        x0, y0 = crop_origin(point, size, rgb.shape[:2])
+        assert self.nets.tip_fine is not None
+        out = self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device))
+        fine = decode(out, spec.head_stride)[0]
+        if fine.conf < self.tip_conf_threshold:
+            return point
+        return fine.point[0] + x0, fine.point[1] + y0
+
+    @torch.inference_mode()
+    def segment_light(
+        self, rgb: np.ndarray, centre_uv: tuple[float, float]
+    ) -> tuple[tuple[float, float] | None, float, np.ndarray, tuple[int, int]]:
+        """Light UNet on the crop centred at ``centre_uv`` + the spec's offset: (centre (u, v) or
+        None, area px, crop mask, crop origin)."""
+        spec = self.nets.light_spec
+        size = (spec.crop_hw[0], spec.crop_hw[1])
+        c = (centre_uv[0] + spec.crop_offset_px[0], centre_uv[1] + spec.crop_offset_px[1])
+        x0, y0 = crop_origin(c, size, rgb.shape[:2])
+        logits = self.nets.light(to_tensor(take_crop(rgb, (x0, y0), size), self.device))
+        prob = torch.sigmoid(logits)[0, 0].float().cpu().numpy()
+        centre, area, mask = largest_blob(prob, self.light_threshold, self.light_open_px, self.light_min_area_px)
+        if centre is not None:
+            centre = (centre[0] + x0, centre[1] + y0)
+        return centre, area, mask, (x0, y0)
+
+    def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None) -> SceneResult:
+        """Tip and light centre of one RGB frame. Without a tip, the light crop is placed at
+        ``hint_light_px`` (the last light estimate) or the light is not searched."""
+        conf, point, box = self.detect_tip(rgb)
+        found = conf >= self.tip_conf_threshold
+        anchor = (
+            point
+            if found
+            else (
+                (
+                    hint_light_px[0] - self.nets.light_spec.crop_offset_px[0],
+                    hint_light_px[1] - self.nets.light_spec.crop_offset_px[1],
+                )
+                if hint_light_px is not None
+                else None
+            )
+        )
+        result = SceneResult(conf, point if found else None, box if found else None, None, 0.0)
+        if anchor is None:
+            return result
+        centre, area, mask, origin = self.segment_light(rgb, anchor)
+        result.light_px, result.light_area_px, result.light_mask, result.crop_xy = centre, area, mask, origin
+        return result
+
+    @torch.inference_mode()
+    def wrist(self, grey: np.ndarray) -> float:
+        """Contact height in mm from one grey wrist frame."""
+        spec = self.nets.height_spec
+        if grey.ndim == 3:
+            grey = cv2.cvtColor(grey, cv2.COLOR_RGB2GRAY)
+        small = cv2.resize(grey, (spec.input_hw[1], spec.input_hw[0]), interpolation=cv2.INTER_AREA)
+        y = float(self.nets.height(to_tensor(small, self.device))[0])
+        return y * spec.scale_mm + spec.offset_mm
+
+
+def set_threads(num_threads: int) -> None:
+    """Size torch's CPU thread pools (intra-op and inter-op) to the cores the process owns."""
+    torch.set_num_threads(max(1, num_threads))
+    try:
+        torch.set_num_interop_threads(max(1, num_threads))
+    except RuntimeError as exc:  # only settable before the first parallel op
+        log.debug("inter-op threads already fixed: %s", exc)
+
+
+def describe(nets: Networks) -> dict[str, Any]:
+    """Parameter counts and specs (for logs and reports)."""
+
+    def n(m: nn.Module | None) -> int:
+        return sum(p.numel() for p in m.parameters()) if m is not None else 0
+
+    return {
+        "tip_params": n(nets.tip),
+        "tip_fine_params": n(nets.tip_fine),
+        "light_params": n(nets.light),
+        "height_params": n(nets.height),
+        "tip_spec": vars(nets.tip_spec),
+        "light_spec": vars(nets.light_spec),
+        "height_spec": vars(nets.height_spec),
+    }

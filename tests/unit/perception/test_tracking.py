@@ -1,0 +1,85 @@
+"""Kalman tracks on the robot clock: convergence, prediction, timeout, gating, re-initialisation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.perception.tracking import Track
+
+MS = 1_000_000
+
+
+def _track(**kw) -> Track:
+    args = dict(accel=200.0, meas_sigma=0.5, init_vel_sigma=100.0, gate_sigma=6.0, reinit_after=3,
+                timeout_s=0.3)
+    args.update(kw)
+    return Track(2, **args)
+
+
+def test_constant_velocity_is_learned_and_extrapolated() -> None:
+    rng = np.random.default_rng(0)
+    t = _track(accel=20.0)
+    v = np.array([30.0, -12.0])  # px/s
+    for k in range(60):
+        stamp = k * 33 * MS
+        t.update(stamp, np.array([100.0, 200.0]) + v * stamp / 1e9 + rng.normal(0, 0.5, 2))
+    last = 59 * 33 * MS
+    est = t.estimate(last + 66 * MS)
+    truth = np.array([100.0, 200.0]) + v * (last + 66 * MS) / 1e9
+    assert est is not None and est.valid
+    sigma = np.sqrt(est.cov[0, 0])
+    assert sigma < 0.5  # below the measurement noise
+    assert np.all(np.abs(est.pos - truth) < 3 * sigma + 0.05)
+
+
+def test_estimate_does_not_change_the_filter() -> None:
+    t = _track()
+    t.update(0, (10.0, 10.0))
+    t.update(33 * MS, (11.0, 10.0))
+    before = t.kf.x.copy()
+    t.estimate(200 * MS)
+    assert np.array_equal(before, t.kf.x)
+
+
+def test_track_goes_invalid_after_timeout_and_stops_extrapolating() -> None:
+    t = _track()
+    for k in range(10):
+        t.update(k * 33 * MS, (10.0 + k, 20.0))
+    last = 9 * 33 * MS
+    assert t.estimate(last + 290 * MS).valid
+    late = t.estimate(last + 310 * MS)
+    assert late is not None and not late.valid
+    assert np.allclose(late.pos, t.estimate(last).pos)  # last estimate, not extrapolated
+
+
+def test_before_any_measurement_there_is_no_estimate() -> None:
+    assert _track().estimate(0) is None
+
+
+def test_outlier_is_gated_and_a_persistent_jump_reinitialises() -> None:
+    t = _track()
+    for k in range(10):
+        t.update(k * 33 * MS, (50.0, 50.0))
+    assert not t.update(10 * 33 * MS, (150.0, 50.0))
+    assert not t.update(11 * 33 * MS, (150.0, 50.0))
+    assert t.update(12 * 33 * MS, (150.0, 50.0))  # third in a row: the object really moved
+    assert np.allclose(t.estimate(12 * 33 * MS).pos, (150.0, 50.0))
+
+
+def test_older_and_non_finite_measurements_are_rejected() -> None:
+    t = _track()
+    t.update(100 * MS, (1.0, 1.0))
+    assert not t.update(50 * MS, (2.0, 2.0))
+    assert not t.update(150 * MS, (np.nan, 2.0))
+    assert t.stale == 1 and t.rejected == 1
+
+
+def test_dt_comes_from_irregular_stamps() -> None:
+    """Irregularly spaced frames of a point moving at 50 px/s: the velocity is still right."""
+    t = _track()
+    stamp = 0
+    for dt_ms in [20, 50, 33, 70, 15, 40, 90, 25, 33, 60, 45, 30]:
+        stamp += dt_ms * MS
+        t.update(stamp, (50.0 * stamp / 1e9, 0.0))
+    ahead = t.estimate(stamp + 100 * MS)
+    assert abs(ahead.pos[0] - 50.0 * (stamp + 100 * MS) / 1e9) < 0.3
