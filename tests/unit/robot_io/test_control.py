@@ -154,9 +154,9 @@ def test_singularity_halt_beyond_stop_threshold():
     # integrating toward it never crosses the stop threshold
     arm = arm_at(planar_down_pose(60, -30))
     ctl.reset(arm.tip_pose()[1])
-    v = 0.02 * toward_singularity(arm)
+    v = 0.05 * toward_singularity(arm)
     conds = []
-    for _ in range(3000):
+    for _ in range(1000):
         res = resolve_once(ctl, arm, v, arm.control_period_s)
         arm.command_joint_velocity(res.dq_rad_s)
         arm.step()

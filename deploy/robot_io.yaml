@@ -1,0 +1,90 @@
+# robot_io: the arm and its cameras on the bus, and the last line of safety.
+# Mirrors the defaults of services/robot_io/config.py (a unit test checks it); override with
+# `--set a.b=value` (e.g. --set backend=kinematic --set real_time_factor=0.5).
+
+backend: sim               # sim (MuJoCo twin) | kinematic (no physics, no cameras) | iiwa (real arm, FRI)
+real_time_factor: 1.0      # robot time per wall time; 0 = as fast as possible (iiwa: the arm's clock paces)
+state_hz: 200.0            # RobotState rate, robot time (>= 100)
+truth_hz: 30.0             # SimTruth rate, robot time (sim only)
+scene:                     # third-person camera -> drs/camera/scene
+  enabled: true
+  hz: 30.0
+  encoding: raw            # raw (rgb8) on one host, jpeg across hosts
+  jpeg_quality: 85
+  mono: false
+wrist:                     # wrist camera -> drs/camera/wrist
+  enabled: true
+  hz: 30.0
+  encoding: raw
+  jpeg_quality: 85
+  mono: true               # grey (mono8)
+control:                   # Cartesian velocity -> joint velocity (damped least squares)
+  orientation_gain_1_s: 5.0
+  max_angular_rad_s: 0.5
+  damping_max: 0.02
+  damping_sigma: 0.02
+  cond_slow: 17.0          # slow down as the Jacobian condition number passes this (MoveIt Servo)
+  cond_stop: 30.0          # halt motion toward the singularity here
+  joint_margin_rad: 0.1
+  joint_velocity_fraction: 0.5
+  joint_accel_rad_s2: 10.0
+safety:
+  watchdog_ms: 100.0       # robot time without a fresh twist -> zero velocity
+  speed_cap_m_s: 0.05
+  reject_above_m_s: 1.0
+  max_command_age_ms: 500.0
+  max_command_future_ms: 5.0
+  workspace_min_m: [0.3, -0.4, 0.0]
+  workspace_max_m: [0.9, 0.4, 0.6]
+  workspace_brake_s: 0.05
+  force_limit_n: 5.0       # protective stop + retract above this contact force
+  retract_mm: 10.0
+  retract_speed_m_s: 0.01
+  require_servo_liveliness: true   # false for tests and data generation
+handheld:                  # operator model: every value is an assumption (see handheld.py)
+  speed_mean_mm_s: 5.0
+  speed_min_mm_s: 3.0
+  speed_max_mm_s: 8.0
+  speed_sd_mm_s: 1.5
+  speed_tau_s: 2.0
+  tremor_freq_min_hz: 8.0
+  tremor_freq_max_hz: 12.0
+  tremor_freq_tau_s: 1.0
+  tremor_amp_min_mm: 0.1
+  tremor_amp_max_mm: 0.3
+  tremor_amp_tau_s: 0.5
+  tremor_vertical_ratio: 0.5
+  drift_sd_mm: 0.7
+  drift_tau_s: 3.0
+  height_sd_mm: 0.3
+  height_tau_s: 1.0
+  contact_offset_mm: 0.0
+  excursion_rate_hz: 0.15
+  excursion_min_mm: 1.0
+  excursion_max_mm: 2.0
+  excursion_min_s: 0.5
+  excursion_max_s: 1.5
+  lift_probability: 0.5
+  lead_in_speed_mm_s: 10.0
+  lead_in_height_mm: 10.0
+  lift_off_mm: 10.0
+  ramp_s: 0.5
+  sample_rate_hz: 1000.0
+  tracking_gain_1_s: 20.0
+kinematic:                 # backend "kinematic"
+  control_period_s: 0.002
+  probe_length_m: 0.12
+  surface_z_m: 0.1
+  surface_stiffness_n_m: 1000.0
+  velocity_time_constant_s: 0.0
+  home_q_rad: [0.0, 0.7853981633974483, 0.0, -1.5707963267948966, 0.0, 0.7853981633974483, 0.0]
+iiwa:                      # backend "iiwa" (needs the pyfri bridge on the robot host)
+  hostname: ''
+  port: 30200
+  probe_length_m: 0.12
+  max_step_rad: 0.002
+sim: {}                    # keyword arguments of the MuJoCo twin
+seed: 0
+threads: 2
+max_queries_per_step: 4
+status_rtf_window_s: 1.0
