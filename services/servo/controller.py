@@ -72,7 +72,8 @@ class ScanState:
     speed_m_s: float = 0.0
     end_since_ns: int | None = None
     rate_px_s: float = 0.0
-    advanced_ns: int | None = None  # last robot time the target moved
+    advanced_ns: int | None = None  # last robot time the target moved at > 10 % of its nominal rate
+    nominal_px_s: float = 0.0
 
 
 class ServoController:
@@ -92,6 +93,7 @@ class ServoController:
         self.reason = ""
         self.line: Line | None = None
         self.rejected = 0
+        self.notice = ""  # the last refused target's reason (shown while there is no other reason)
         self.features: Features | None = None  # latest valid
         self.height: Height | None = None  # latest valid
         self.robot: RobotState | None = None
@@ -160,6 +162,7 @@ class ServoController:
                          t.line_id, t.sample_id)
         self.features = None  # only features newer than the target count
         self._scan = ScanState()
+        self.notice = ""
         self._set_stage(Stage.APPROACH, "")
         return None
 
@@ -327,7 +330,8 @@ class ServoController:
         lag = max(float(np.linalg.norm(e[:2])), float(np.linalg.norm(e[2:])))
         span = max(c.scan_lead_max_px - c.scan_lead_soft_px, 1e-6)
         lead = float(np.clip(1.0 - (lag - c.scan_lead_soft_px) / span, 0.0, 1.0))
-        rate = v_set / m_per_px * scale * lead
+        sc.nominal_px_s = v_set / m_per_px
+        rate = sc.nominal_px_s * scale * lead
         if sc.sigma_px >= line.length_px:
             rate = 0.0
         sc.sigma_px = min(line.length_px, sc.sigma_px + rate * dt)
@@ -359,7 +363,7 @@ class ServoController:
         if max(err_tip, err_light) > c.scan_abort_err_px:
             self.abort(f"scan tracking error {max(err_tip, err_light):.1f} px")
             return
-        if sc.rate_px_s > 0 or sc.advanced_ns is None:
+        if sc.rate_px_s > 0.1 * sc.nominal_px_s or sc.advanced_ns is None:
             sc.advanced_ns = now
         if sc.end_since_ns is None and age_s(now, sc.advanced_ns) > c.scan_stall_s:
             self.abort(f"scan stalled for {age_s(now, sc.advanced_ns):.1f} s (tip not following)")
@@ -394,7 +398,7 @@ class ServoController:
         """The status message of this instant."""
         return ServoStatus(
             stamp_ns=self.now_ns(), seq=seq, stage=self.stage,
-            line_id=self.line.line_id if self.line else "", reason=self.reason,
+            line_id=self.line.line_id if self.line else "", reason=self.reason or self.notice,
             error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
             beta=float(self._beta), progress=self.progress(), rejected=self.rejected,
         )

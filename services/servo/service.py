@@ -31,7 +31,7 @@ from .config import JacobianConfig, ServoConfig
 from .controller import ACTIVE, ServoController
 from .jacobian import InverseJacobian, load_estimator
 from .jacobian.analytic import AnalyticJacobian
-from .target import read_target
+from .target import parse_target, validate_target
 
 log = logging.getLogger(__name__)
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -141,9 +141,14 @@ class ServoService:
     def _on_target(self, key: str, payload: bytes) -> None:
         ctl = self.controller
         try:
-            t = read_target(payload, self.cfg.targets)
-        except (DecodeError, ValidationError) as exc:
+            t = parse_target(payload)
+        except DecodeError as exc:
             self._reject(key, "?", str(exc))
+            return
+        try:
+            validate_target(t, self.cfg.targets)
+        except ValidationError as exc:
+            self._reject(key, t.line_id or "?", str(exc))
             return
         if not t.line_id:
             self._auto_ids += 1
@@ -157,16 +162,18 @@ class ServoService:
     def _reject(self, key: str, line_id: str, why: str) -> None:
         ctl = self.controller
         ctl.rejected += 1
+        ctl.notice = f"target {line_id!r} rejected: {why}"
         self.decoder.reject(key, why)
         status = ctl.status(self._next_status_seq())
-        status.reason = f"target {line_id!r} rejected: {why}"
+        status.reason = ctl.notice
+        self._last_status = (ctl.stage, ctl.reason, ctl.rejected)
         self._send_status(status)
 
     def _publish_twist(self, v: np.ndarray | None, fresh: bool) -> None:
         if v is None:
             return
         now = self.controller.now_ns()
-        period = int(NS_PER_S / self.cfg.twist_hz)
+        period = int(NS_PER_S / self.cfg.twist_hz) // 2  # a held command is repeated at 2× the minimum rate
         if not fresh and self._last_twist_ns is not None and now - self._last_twist_ns < period:
             return
         f = self.controller.features

@@ -1,0 +1,118 @@
+"""PIDs, IBVS law and gain schedule, mixer blend weight and limits."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from services.servo.config import HeightPidConfig, IbvsConfig, MixerConfig, SampleTuning
+from services.servo.ibvs import Ibvs, adaptive_gain, feature_error, feedforward
+from services.servo.jacobian.base import weighted_lls
+from services.servo.mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
+from services.servo.pid import Pid, PidGains, limit_norm
+
+
+def test_pid_terms() -> None:
+    pid = Pid(PidGains(kp=2.0, ki=1.0, kd=0.5))
+    assert pid.update(1.0, 0.1)[0] == pytest.approx(2.0 + 0.1)  # P + I (no derivative yet)
+    assert pid.update(2.0, 0.1)[0] == pytest.approx(4.0 + 0.3 + 0.5 * 10.0)
+    pid.reset()
+    assert pid.update(1.0, 0.0)[0] == pytest.approx(2.0)  # dt 0: no integration
+
+
+def test_pid_anti_windup_and_output_limit_keep_direction() -> None:
+    pid = Pid(PidGains(kp=0.0, ki=1.0, integral_limit=0.5), dim=2)
+    for _ in range(100):
+        out = pid.update(np.array([1.0, -1.0]), 0.1)
+    assert np.allclose(out, [0.5, -0.5])
+    lim = Pid(PidGains(kp=10.0, output_limit=1.0), dim=2).update(np.array([3.0, 4.0]), 0.1)
+    assert np.linalg.norm(lim) == pytest.approx(1.0)
+    assert lim[1] / lim[0] == pytest.approx(4 / 3)
+    assert np.array_equal(limit_norm(np.array([0.1, 0.0]), 1.0), [0.1, 0.0])
+
+
+def test_pid_derivative_is_low_pass_filtered() -> None:
+    raw = Pid(PidGains(kp=0.0, kd=1.0))
+    filt = Pid(PidGains(kp=0.0, kd=1.0, d_filter_s=0.1))
+    raw.update(0.0, 0.01), filt.update(0.0, 0.01)
+    step_raw, step_filt = raw.update(1.0, 0.01)[0], filt.update(1.0, 0.01)[0]
+    assert step_raw == pytest.approx(100.0)
+    assert 0 < step_filt < 0.2 * step_raw
+
+
+def test_adaptive_gain_schedule() -> None:
+    cfg = IbvsConfig(gain_zero_per_s=3.0, gain_inf_per_s=1.0, gain_slope_per_s_px=0.05)
+    assert adaptive_gain(0.0, cfg) == pytest.approx(3.0)
+    assert adaptive_gain(1e6, cfg) == pytest.approx(1.0)
+    gains = [adaptive_gain(x, cfg) for x in np.linspace(0, 500, 50)]
+    assert all(a >= b for a, b in zip(gains, gains[1:], strict=False))  # decreasing with error
+    eps = 1e-4
+    assert (adaptive_gain(eps, cfg) - 3.0) / eps == pytest.approx(-0.05, rel=1e-3)  # slope at 0
+
+
+def test_ibvs_law_and_saturation_keep_direction() -> None:
+    j_inv = np.random.default_rng(0).normal(0, 1e-3, (3, 4))
+    cfg = IbvsConfig(gain_zero_per_s=2.0, gain_inf_per_s=2.0, max_speed_m_s=10.0)
+    e = np.array([1.0, -2.0, 0.5, 0.0])
+    v = Ibvs(cfg).action(j_inv, e, 0.033)
+    assert np.allclose(v, -2.0 * j_inv @ e)  # v = -lambda J⁺ e
+    big = Ibvs(IbvsConfig(gain_zero_per_s=2.0, gain_inf_per_s=2.0, max_speed_m_s=0.001)).action(j_inv, 1e3 * e, 0.03)
+    assert np.linalg.norm(big) == pytest.approx(0.001)
+    cos = big @ v / (np.linalg.norm(big) * np.linalg.norm(v))
+    assert cos == pytest.approx(1.0)
+
+
+def test_feature_error_and_feedforward() -> None:
+    assert np.array_equal(feature_error(np.array([10.0, 20, 30, 40]), np.array([1.0, 2.0])), [9, 18, 29, 38])
+    j_inv = np.arange(12.0).reshape(3, 4)
+    assert np.allclose(feedforward(j_inv, np.array([1.0, 2.0])), j_inv @ [1, 2, 1, 2])
+
+
+def test_rank3_lls_ignores_the_noise_only_direction_that_plain_ls_fits() -> None:
+    rng = np.random.default_rng(1)
+    J = rng.normal(0, 2000, (4, 3))
+    v = rng.normal(0, 0.01, (300, 3))
+    s_dot = v @ J.T + rng.normal(0, 0.05, (300, 4))
+    truth = np.linalg.pinv(J)
+    err3 = np.linalg.norm(weighted_lls(s_dot, v, rank=3) - truth)
+    err4 = np.linalg.norm(weighted_lls(s_dot, v, rank=4) - truth)
+    assert err3 < 0.1 * err4
+
+
+TUNE = SampleTuning(h_star_mm=0.0, alpha=0.2, k_mm=4.0)
+
+
+def test_blend_weight_formula_and_limits() -> None:
+    assert blend_weight(0.0, TUNE) == pytest.approx(0.2)  # at h*: alpha
+    d = 3.0
+    assert blend_weight(d, TUNE) == pytest.approx(0.2 + 0.8 * (1 - math.exp(-d / 4.0)))
+    assert blend_weight(100.0, TUNE) == pytest.approx(1.0)  # far above: visual servo only
+    ws = [blend_weight(x, TUNE) for x in np.linspace(0, 40, 41)]
+    assert all(a <= b for a, b in zip(ws, ws[1:], strict=False))
+
+
+def test_pressing_in_is_clamped_to_alpha_never_inverting_the_visual_servo() -> None:
+    for d in (-0.5, -1.0, -5.0, -1e4):
+        assert blend_weight(d, TUNE) == pytest.approx(0.2)
+    assert blend_weight(-0.5, TUNE, beta_min=0.0) == pytest.approx(0.2 + 0.8 * (1 - math.exp(0.125)))
+    assert blend_weight(-10.0, TUNE, beta_min=0.0) == 0.0
+
+
+def test_height_compensation_pushes_towards_h_star() -> None:
+    hc = HeightCompensator(HeightPidConfig(kp_m_s_per_mm=0.004, ki_m_s2_per_mm=0.0, max_speed_m_s=0.01))
+    assert hc.action(2.0, 0.0, 0.03)[2] == pytest.approx(-0.008)  # above: move down
+    assert hc.action(-1.0, 0.0, 0.03)[2] == pytest.approx(0.004)  # pressed in: move up
+    assert hc.action(50.0, 0.0, 0.03)[2] == pytest.approx(-0.01)  # saturated
+    assert np.array_equal(hc.action(1.0, 0.0, 0.03)[:2], [0.0, 0.0])
+
+
+def test_mix_and_limits() -> None:
+    a_vs, a_hc = np.array([0.01, 0.0, -0.01]), np.array([0.0, 0.0, 0.004])
+    assert np.allclose(mix(a_vs, a_hc, 0.25), [0.0025, 0.0, -0.0025 + 0.003])
+    cfg = MixerConfig(descent_min_m_s=0.002, descent_gain_per_s=1.0)
+    v = limit_descent(np.array([0.005, 0.0, -0.02]), 3.0, cfg)
+    assert v[2] == pytest.approx(-0.005) and v[0] == 0.005
+    assert limit_descent(np.array([0.0, 0.0, 0.02]), 0.0, cfg)[2] == 0.02  # up is never limited
+    assert np.linalg.norm(final_limit(np.array([0.03, 0.04, 0.0]), 0.01)) == pytest.approx(0.01)

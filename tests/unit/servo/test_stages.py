@@ -1,0 +1,292 @@
+"""Every stage transition and safety rule of the controller, on hand-fed messages (robot clock)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.clock import s_to_ns
+from common.schemas import EStop, Features, Height, RobotMode, RobotState, Stage, Target
+from services.servo.camera import PinholeCamera
+from services.servo.config import ServoConfig
+from services.servo.controller import ServoController
+from services.servo.jacobian.analytic import AnalyticJacobian
+
+CAM = PinholeCamera.look_at(fx_px=1100, fy_px=1100, cx_px=320, cy_px=240,
+                            position_m=np.array([0.6, -0.45, 0.45]), target_m=np.array([0.6, 0.0, 0.1]))
+START, END = [320.0, 240.0], [400.0, 240.0]
+
+
+class Feeder:
+    """Feeds a controller with RobotState, Features and Height at 30 Hz on a fake robot clock."""
+
+    def __init__(self, cfg: ServoConfig | None = None) -> None:
+        self.t_ns = 0
+        self.wall = 0.0
+        self.ctl = ServoController(cfg or ServoConfig(), AnalyticJacobian(CAM, 0.57), wall_clock=lambda: self.wall)
+        self.ctl.set_robot_alive(True)
+        self.s = START + START
+        self.h = 0.0
+        self.z = 0.1
+        self.vel = [0.0, 0.0, 0.0]
+        self.mode = RobotMode.SERVO
+        self.features_on = True
+        self.height_on = True
+        self.robot_on = True
+        self.light_valid = True
+        self.cmds: list[np.ndarray | None] = []
+
+    def step(self, dt_s: float = 1 / 30) -> np.ndarray | None:
+        self.t_ns += s_to_ns(dt_s)
+        self.wall += dt_s
+        if self.robot_on:
+            self.ctl.observe_robot_state(RobotState(self.t_ns, 0, [0.0] * 7, [0.0] * 7, [0.6, 0.0, self.z],
+                                                    [0, 1, 0, 0], self.vel, [0.0] * 3, self.mode))
+        if self.features_on:
+            self.ctl.observe_features(Features(self.t_ns, 0, self.s[:2], self.s[2:], [0.0] * 4, [0.0] * 4,
+                                               True, self.light_valid))
+        if self.height_on:
+            self.ctl.observe_height(Height(self.t_ns, 0, self.h, 0.05, True))
+        v, _ = self.ctl.tick()
+        self.cmds.append(v)
+        return v
+
+    def run(self, seconds: float) -> None:
+        for _ in range(int(round(seconds * 30))):
+            self.step()
+
+    def submit(self, start=START, end=END, speed=5.0, line_id="L") -> str | None:
+        return self.ctl.submit_target(Target(list(start), list(end), speed, line_id))
+
+    @property
+    def stage(self) -> str:
+        return self.ctl.stage
+
+
+@pytest.fixture
+def fd() -> Feeder:
+    f = Feeder()
+    f.run(0.1)
+    return f
+
+
+def test_idle_commands_nothing(fd: Feeder) -> None:
+    assert fd.stage == Stage.IDLE
+    assert all(c is None for c in fd.cmds)
+
+
+def test_idle_to_approach_to_scan_after_dwell(fd: Feeder) -> None:
+    fd.s = [330.0, 230.0, 330.0, 250.0]
+    fd.h = 5.0
+    assert fd.submit() is None
+    assert fd.stage == Stage.APPROACH
+    fd.run(1.0)
+    assert fd.stage == Stage.APPROACH  # features off target
+    assert fd.cmds[-1] is not None and np.linalg.norm(fd.cmds[-1]) > 0
+    fd.s, fd.h = START + START, 0.1  # settled
+    fd.run(0.2)
+    assert fd.stage == Stage.APPROACH  # dwell 0.3 s not over yet
+    fd.run(0.2)
+    assert fd.stage == Stage.SCAN
+
+
+def test_approach_needs_the_height_band(fd: Feeder) -> None:
+    fd.submit()
+    fd.h = 0.8  # features on target but above the 0.5 mm band
+    fd.run(1.0)
+    assert fd.stage == Stage.APPROACH
+    fd.h = -0.3
+    fd.run(0.5)
+    assert fd.stage == Stage.SCAN
+
+
+def test_scan_moves_the_target_and_finishes_with_retract_then_done(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.5)
+    assert fd.stage == Stage.SCAN
+    fd.vel = [0.005, 0.0, 0.0]  # robot reports the set speed
+    fd.run(0.5)
+    p1 = fd.ctl.progress()
+    assert 0 < p1 < 1
+    v = fd.cmds[-1]
+    assert v[0] > 0.003  # feed-forward along +u, which is +x for this camera
+    # the tip follows the target exactly
+    for _ in range(600):
+        tgt = fd.ctl.line.point(fd.ctl._scan.sigma_px)
+        fd.s = [float(tgt[0]), float(tgt[1])] * 2
+        fd.step()
+        if fd.stage != Stage.SCAN:
+            break
+    assert fd.stage == Stage.RETRACT and fd.ctl.reason == "scan complete"
+    assert fd.ctl.progress() == pytest.approx(1.0)
+    assert fd.cmds[-1][2] > 0 and np.allclose(fd.cmds[-1][:2], 0)  # straight up
+    for _ in range(200):
+        fd.z += 0.01 / 30  # robot rises at the commanded 10 mm/s
+        fd.step()
+        if fd.stage != Stage.RETRACT:
+            break
+    assert fd.stage == Stage.DONE
+    assert fd.cmds[-1] is None
+
+
+def test_retract_ends_by_timeout_when_the_robot_cannot_rise(fd: Feeder) -> None:
+    fd.submit()
+    fd.ctl.abort("test")
+    assert fd.stage == Stage.RETRACT
+    fd.run(4.0)
+    assert fd.stage == Stage.RETRACT
+    fd.run(1.5)
+    assert fd.stage == Stage.ABORTED and fd.ctl.reason == "test"
+
+
+def test_scan_speed_loop_raises_the_target_rate_when_the_tip_is_slow(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.5)
+    fd.vel = [0.005, 0.0, 0.0]
+    fd.run(0.1)
+    fd.run(0.3)
+    rate_ok = fd.ctl._scan.rate_px_s
+    fd.ctl._scan.sigma_px = 0.0  # (keep the lag small: the target did not run away)
+    fd.vel = [0.002, 0.0, 0.0]
+    fd.run(0.6)
+    fd.ctl._scan.sigma_px = 0.0
+    fd.step()
+    assert fd.ctl._scan.rate_px_s > 1.2 * rate_ok
+
+
+def test_target_waits_for_a_lagging_tip(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.5)
+    assert fd.stage == Stage.SCAN
+    fd.vel = [0.005, 0.0, 0.0]
+    fd.run(3.0)  # the tip never moves: the target runs ahead by at most the lead limit
+    lag = fd.ctl._scan.sigma_px
+    assert lag <= fd.ctl.cfg.stages.scan_lead_max_px + 1.0
+    assert fd.ctl._scan.rate_px_s < 0.1 * fd.ctl._scan.nominal_px_s
+    assert fd.stage == Stage.SCAN
+    fd.run(5.0)  # stalled too long
+    assert fd.stage == Stage.RETRACT and "stalled" in fd.ctl.reason
+
+
+def test_scan_tracking_error_aborts(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.5)
+    fd.s = [320.0, 320.0, 320.0, 320.0]  # 80 px off the line
+    fd.step()
+    assert fd.stage == Stage.RETRACT and "tracking error" in fd.ctl.reason
+
+
+def test_pressing_too_deep_aborts(fd: Feeder) -> None:
+    fd.submit()
+    fd.h = -6.0
+    fd.step()
+    assert fd.stage == Stage.RETRACT and "pressed in" in fd.ctl.reason
+
+
+def test_approach_timeout_aborts() -> None:
+    cfg = ServoConfig()
+    cfg.stages.approach_timeout_s = 2.0
+    fd = Feeder(cfg)
+    fd.run(0.1)
+    fd.s = [300.0, 200.0, 300.0, 220.0]
+    fd.h = 10.0
+    fd.submit()
+    fd.run(1.9)
+    assert fd.stage == Stage.APPROACH
+    fd.run(0.3)
+    assert fd.stage == Stage.RETRACT and "timed out" in fd.ctl.reason
+
+
+def test_busy_targets_are_refused_and_terminal_stages_accept(fd: Feeder) -> None:
+    assert fd.submit(line_id="a") is None
+    assert "busy" in fd.submit(line_id="b")
+    fd.ctl.abort("x", retract=False)
+    assert fd.stage == Stage.ABORTED
+    assert fd.submit(line_id="c") is None
+    assert fd.ctl.line.line_id == "c"
+
+
+@pytest.mark.parametrize(("what", "expect_abort_s"), [("features", 1.0), ("height", 1.0)])
+def test_stale_inputs_hold_then_abort_and_retract(fd: Feeder, what: str, expect_abort_s: float) -> None:
+    fd.s = [330.0, 230.0, 330.0, 250.0]
+    fd.h = 10.0
+    fd.submit()
+    fd.run(0.5)
+    assert np.linalg.norm(fd.cmds[-1]) > 0
+    setattr(fd, f"{what}_on", False)
+    fd.run(0.3)  # past hold_after_s = 0.2
+    assert fd.stage == Stage.APPROACH
+    assert np.array_equal(fd.cmds[-1], np.zeros(3))  # hold
+    fd.run(0.8)  # past abort_after_s = 1.0
+    assert fd.stage == Stage.RETRACT and f"{what} lost" in fd.ctl.reason
+    assert fd.cmds[-1][2] > 0
+
+
+def test_invalid_light_counts_as_missing(fd: Feeder) -> None:
+    fd.submit()
+    fd.light_valid = False
+    fd.run(0.5)
+    assert np.array_equal(fd.cmds[-1], np.zeros(3))
+    fd.run(1.0)
+    assert "features lost" in fd.ctl.reason
+
+
+def test_robot_lost_in_robot_time_stops_commanding(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.2)
+    fd.robot_on = False  # features keep coming, robot state does not
+    fd.run(0.5)
+    assert fd.stage == Stage.ABORTED and "robot_io lost" in fd.ctl.reason
+    assert fd.cmds[-1] is None
+
+
+def test_robot_lost_in_wall_time_stops_commanding(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.2)
+    fd.wall += 1.5  # the robot clock stopped: nothing arrives
+    v, _ = fd.ctl.tick()
+    assert v is None and fd.stage == Stage.ABORTED and "wall" in fd.ctl.reason
+
+
+def test_robot_liveliness_gone_stops_commanding(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.2)
+    fd.ctl.set_robot_alive(False)
+    assert fd.step() is None
+    assert fd.stage == Stage.ABORTED and "liveliness" in fd.ctl.reason
+    assert "liveliness" in fd.submit()  # and no new line starts
+
+
+def test_estop_message_and_robot_modes_abort_without_retract(fd: Feeder) -> None:
+    fd.submit()
+    fd.ctl.on_estop(EStop(True, "operator"))
+    assert fd.stage == Stage.ABORTED and "operator" in fd.ctl.reason
+    fd.mode = RobotMode.ESTOP
+    fd.step()
+    assert "e-stop" in fd.submit()
+    fd.mode = RobotMode.SERVO
+    fd.step()
+    fd.submit()
+    fd.mode = RobotMode.PROTECTIVE_STOP
+    fd.step()
+    assert fd.stage == Stage.ABORTED and "protective stop" in fd.ctl.reason
+    assert fd.cmds[-1] is None
+
+
+def test_target_refused_without_robot() -> None:
+    ctl = ServoController(ServoConfig(), AnalyticJacobian(CAM, 0.57), wall_clock=lambda: 0.0)
+    assert "no robot state" in ctl.submit_target(Target(START, END))
+    assert ctl.stage == Stage.IDLE
+
+
+def test_status_reports_stage_errors_and_beta(fd: Feeder) -> None:
+    fd.s = [330.0, 230.0, 330.0, 250.0]
+    fd.h = 8.0
+    fd.submit(line_id="L7")
+    fd.run(0.2)
+    st = fd.ctl.status(seq=3)
+    assert (st.stage, st.line_id, st.seq) == (Stage.APPROACH, "L7", 3)
+    assert st.error_px == pytest.approx([10.0, -10.0, 10.0, 10.0])
+    assert st.height_err_mm == pytest.approx(8.0)
+    assert 0.2 < st.beta < 1.0
+    assert st.stamp_ns == fd.t_ns
