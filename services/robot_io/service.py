@@ -88,6 +88,52 @@ def encode_frame(frame: np.ndarray, cam: CameraConfig, *, stamp_ns: int, seq: in
     return Image.from_array(frame, stamp_ns=stamp_ns, seq=seq, camera=name)
 
 
+class CameraStream:
+    """One camera's publication on robot time: a frame is taken when ``hz`` says so and stamped
+    with that robot time. A camera with ``submit()`` (the twin's, rendering in a worker thread)
+    renders while the arm keeps stepping; its frame is published once ready, and at the latest
+    when the next one is due (so the frame rate in robot time is exact)."""
+
+    def __init__(self, name: str, cam: Camera, cfg: CameraConfig, key: str) -> None:
+        self.name, self.cam, self.cfg, self.key = name, cam, cfg, key
+        self.rate = StampRate(cfg.hz)
+        self.seq = 0
+        self._pending: tuple[int, Any] | None = None
+        self._async = callable(getattr(cam, "submit", None))
+
+    def _image(self, frame: np.ndarray, stamp_ns: int) -> Image:
+        img = encode_frame(frame, self.cfg, stamp_ns=stamp_ns, seq=self.seq, name=self.name)
+        self.seq += 1
+        return img
+
+    def _finish(self) -> Image:
+        assert self._pending is not None
+        stamp, fut = self._pending
+        self._pending = None
+        result = fut.result()
+        return self._image(getattr(result, "image", result), stamp)
+
+    def poll(self, now_ns: int) -> list[Image]:
+        """Frames ready to publish at robot time ``now_ns`` (starts a new one when due)."""
+        out = []
+        if self._pending is not None and self._pending[1].done():
+            out.append(self._finish())
+        if self.rate.due(now_ns):
+            if self._pending is not None:
+                out.append(self._finish())  # the previous render is late: wait for it
+            if self._async:
+                self._pending = (now_ns, self.cam.submit())  # type: ignore[attr-defined]
+            else:
+                out.append(self._image(self.cam.grab(), now_ns))
+        return out
+
+    def reset(self) -> None:
+        """Forget a frame in flight (after a teleport or reset its content is stale)."""
+        if self._pending is not None:
+            self._pending[1].cancel()
+            self._pending = None
+
+
 # ---------------------------------------------------------------- request arguments
 
 
@@ -156,11 +202,11 @@ class RobotIoService:
         self.controller.reset(arm.tip_pose()[1])
         self._token = bus.declare_token(keys.alive("robot_io"))
         log.info("robot_io ready: backend %s, control period %.1f ms, cameras %s", cfg.backend,
-                 arm.control_period_s * 1e3, [c[0] for c in self._cameras] or "none")
+                 arm.control_period_s * 1e3, [c.name for c in self._cameras] or "none")
 
     # ------------------------------------------------------------ set-up helpers
 
-    def _camera_plan(self) -> list[tuple[str, Camera, CameraConfig, StampRate, str]]:
+    def _camera_plan(self) -> list[CameraStream]:
         cams = getattr(self.twin, "cameras", None) or getattr(self.arm, "cameras", None) or {}
         plan = []
         for name, cam in cams.items():
@@ -171,7 +217,7 @@ class RobotIoService:
                 continue
             key = {"scene": self.keys.camera_scene, "wrist": self.keys.camera_wrist}.get(
                 name, f"{self.keys.prefix}/camera/{name}")
-            plan.append((name, cam, cam_cfg, StampRate(cam_cfg.hz), key))
+            plan.append(CameraStream(name, cam, cam_cfg, key))
         return plan
 
     def _truth_sample_id(self) -> str:
@@ -236,6 +282,8 @@ class RobotIoService:
 
     def _after_teleport(self) -> None:
         self._end_handheld("cancelled: arm teleported")
+        for stream in self._cameras:
+            stream.reset()
         self.safety.reset()
         self.controller.reset(self.arm.tip_pose()[1])
         self.sample_id = self._truth_sample_id()
@@ -387,10 +435,9 @@ class RobotIoService:
     def _publish(self, now_ns: int, out: SafetyOutput, res: Resolution) -> None:
         if self._state_rate.due(now_ns):
             self._publish_state(now_ns, out, res)
-        for name, cam, cam_cfg, rate, key in self._cameras:
-            if rate.due(now_ns):
-                img = encode_frame(cam.grab(), cam_cfg, stamp_ns=now_ns, seq=self._next_seq(key), name=name)
-                self.bus.publish(key, img, QoS.IMAGE)
+        for stream in self._cameras:
+            for img in stream.poll(now_ns):
+                self.bus.publish(stream.key, img, QoS.IMAGE)
         if self.twin is not None and self._truth_rate.due(now_ns):
             self._publish_truth(now_ns)
 

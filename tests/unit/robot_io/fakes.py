@@ -3,6 +3,8 @@ velocities, no physics) dressed up as a twin with tiny cameras and a truth snaps
 
 from __future__ import annotations
 
+from concurrent.futures import Future
+
 import numpy as np
 
 from services.robot_io.arm import TruthSnapshot
@@ -61,3 +63,43 @@ class FakeTwin(KinematicArm):
                                                                            self.cfg.surface_z_m),
                              contact_height_mm=height_mm, contact_force_n=self.external_force_n(),
                              in_contact=height_mm <= 0, sample_id=self.sample)
+
+
+class LazyFuture(Future):
+    """A render in flight: ``done()`` only after the camera ``finish()``-es it; ``result()``
+    waits for it (here: completes it at once, as a render would eventually)."""
+
+    def __init__(self, frame: np.ndarray) -> None:
+        super().__init__()
+        self._frame = frame
+
+    def finish(self) -> None:
+        if not self.done():
+            self.set_result(Frame(self._frame))
+
+    def result(self, timeout: float | None = None) -> Frame:
+        self.finish()
+        return super().result(timeout)
+
+
+class Frame:
+    def __init__(self, image: np.ndarray) -> None:
+        self.image = image
+
+
+class FakeAsyncCamera(FakeCamera):
+    """A camera that renders in the background like the twin's (``submit`` returns a future)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.in_flight: list[LazyFuture] = []
+        self.forced = 0
+
+    def submit(self) -> LazyFuture:
+        fut = LazyFuture(self.grab())
+        self.in_flight.append(fut)
+        return fut
+
+    def finish_all(self) -> None:
+        for fut in self.in_flight:
+            fut.finish()

@@ -14,9 +14,10 @@ from common.errors import ConfigError
 from common.schemas import Image, Reply, Request, SimTruth
 from services.robot_io.backends import BackendUnavailableError, KinematicArm
 from services.robot_io.config import CameraConfig, RobotIoConfig
-from services.robot_io.service import bootstrap, encode_frame
+from services.robot_io.service import CameraStream, bootstrap, encode_frame
 
 from .conftest import make_rig
+from .fakes import FakeAsyncCamera
 
 DEPLOY = Path(__file__).resolve().parents[3] / "deploy" / "robot_io.yaml"
 
@@ -164,3 +165,22 @@ class _Query:
 def test_deploy_yaml_mirrors_the_defaults():
     assert DEPLOY.exists()
     assert to_dict(load_config(RobotIoConfig, DEPLOY)) == to_dict(RobotIoConfig())
+
+
+def test_background_renders_are_published_with_their_exposure_stamp():
+    rig = make_rig()
+    cam = FakeAsyncCamera("scene", 16, 12, 3, rig.twin)
+    stream = CameraStream("scene", cam, CameraConfig(), rig.keys.camera_scene)
+    rig.svc._cameras = [stream]
+    scene = rig.peer.subscribe(rig.keys.camera_scene, 100)
+    rig.step(1)  # t = 0: render submitted, not finished
+    assert scene.drain() == [] and len(cam.in_flight) == 1
+    rig.step(3)
+    cam.finish_all()  # the render finishes while the arm keeps stepping
+    rig.step(1)
+    first = stamps(scene, Image)
+    assert [m.stamp_ns for m in first] == [0]  # stamped with the exposure time, published later
+    rig.step(int(0.1 / rig.twin.control_period_s))  # never finished: each is forced when the next is due
+    late = stamps(scene, Image)
+    assert [m.stamp_ns for m in late] == cam.grabs[1:len(late) + 1]
+    assert [m.seq for m in late] == list(range(1, len(late) + 1))
