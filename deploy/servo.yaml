@@ -74,6 +74,7 @@ stages:
   scan_speed_kp: 0.5
   scan_speed_ki_per_s: 0.5
   scan_speed_filter_s: 0.3
+  scan_speed_warmup_s: 0.5
   scan_rate_min_scale: 0.3
   scan_rate_max_scale: 3.0
   end_tol_px: 3.0

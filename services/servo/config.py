@@ -142,6 +142,7 @@ class StageConfig:
     scan_speed_kp: float = 0.5  # speed loop on the target's advance (per unit relative error)
     scan_speed_ki_per_s: float = 0.5
     scan_speed_filter_s: float = 0.3  # low-pass on the measured tip speed
+    scan_speed_warmup_s: float = 0.5  # feed-forward only for this long after the scan starts
     scan_rate_min_scale: float = 0.3
     scan_rate_max_scale: float = 3.0
     end_tol_px: float = 3.0

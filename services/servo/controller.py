@@ -322,10 +322,14 @@ class ServoController:
         m_per_px = float(np.linalg.norm(feedforward(j_inv, line.direction)[:2]))
         if m_per_px <= 1e-9:
             raise DrsError("inverse Jacobian gives no motion along the line")
-        rel_err = (v_set - sc.speed_m_s) / v_set
         lo, hi = c.scan_rate_min_scale, c.scan_rate_max_scale
-        sc.speed_integral = float(np.clip(sc.speed_integral + rel_err * dt * c.scan_speed_ki_per_s, lo - 1, hi - 1))
-        scale = float(np.clip(1.0 + c.scan_speed_kp * rel_err + sc.speed_integral, lo, hi))
+        if age_s(self.now_ns(), self._stage_since_ns) < c.scan_speed_warmup_s:
+            scale = 1.0  # feed-forward only while the tip accelerates (no wind-up of the speed loop)
+        else:
+            rel_err = (v_set - sc.speed_m_s) / v_set
+            sc.speed_integral = float(np.clip(sc.speed_integral + rel_err * dt * c.scan_speed_ki_per_s,
+                                              lo - 1, hi - 1))
+            scale = float(np.clip(1.0 + c.scan_speed_kp * rel_err + sc.speed_integral, lo, hi))
         e = feature_error(s, line.point(sc.sigma_px))
         lag = max(float(np.linalg.norm(e[:2])), float(np.linalg.norm(e[2:])))
         span = max(c.scan_lead_max_px - c.scan_lead_soft_px, 1e-6)

@@ -156,7 +156,8 @@ def _check_robot(rs: RobotState) -> None:
 
 class BusLink:
     """robot_io over the bus. ``place`` queries ``keys.robot_cmd("place")`` with
-    ``{"x_m", "y_m", "height_mm"}``; twists go out with ``QoS.CONTROL``."""
+    ``{"x_m", "y_m", "height_mm"}``; twists go out with ``QoS.CONTROL`` and source ``servo``
+    (robot_io obeys one owner; do not run the servo service at the same time)."""
 
     def __init__(self, bus: Bus, keys: Keys, query_timeout_s: float = 10.0, wait_s: float = 0.05,
                  lost_wall_s: float = 5.0) -> None:
@@ -189,7 +190,7 @@ class BusLink:
 
     def send(self, v_m_s: np.ndarray) -> None:
         self.bus.publish(self.keys.twist, Twist(self.last_stamp_ns, self.seq, [float(x) for x in v_m_s],
-                                                "jacobian-collect"), QoS.CONTROL)
+                                                "servo"), QoS.CONTROL)
         self.seq += 1
 
     def inputs(self) -> list[object]:
