@@ -1,0 +1,147 @@
+"""Spectrometer commands: ``drs calibrate``, ``drs compare``, ``drs spectro ...``, ``drs bench spectro``.
+
+- ``drs calibrate dark|white``: ask the running spectro service to take a reference;
+- ``drs compare --manual FILES --auto FILES [--out DIR]``: the seed's Table II and Fig. 8;
+- ``drs spectro simulate --sample S --height-mm H [--force-n F] --json FILE``: one processed
+  spectrum from the sim forward model;
+- ``drs spectro status``: the service's status; ``drs spectro figures --out DIR``: the model
+  figures of ``docs/spectro.md``;
+- ``drs bench spectro --json FILE``: processing throughput and end-to-end acquisition rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from ._bench_registry import add_bench, emit_json
+
+
+def _bus_config(args: argparse.Namespace) -> Any:
+    from common.bus import BusConfig
+
+    env = args.env
+    return BusConfig(connect=args.connect or env.zenoh_connect, config_file=env.zenoh_config,
+                     key_prefix=env.key_prefix)
+
+
+def _query(args: argparse.Namespace, command: str, request_args: dict[str, Any]) -> int:
+    """Ask ``drs/spectro/cmd/<command>``; print the reply as JSON; 0 if ok, 1 if refused."""
+    from common.bus import ZenohBus
+    from common.keys import Keys
+    from common.schemas import Request
+
+    bus_cfg = _bus_config(args)
+    with ZenohBus(bus_cfg) as bus:
+        reply = bus.query(Keys(bus_cfg.key_prefix).spectro_cmd(command), Request(command, request_args),
+                          timeout_s=args.timeout_s)
+    if not reply.ok:
+        print(f"drs: {command} refused: {reply.error}", file=sys.stderr)
+        return 1
+    print(json.dumps(reply.data, indent=2, sort_keys=True))
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    """``drs calibrate dark|white``."""
+    request: dict[str, Any] = {"kind": args.kind}
+    if args.averages is not None:
+        request["averages"] = args.averages
+    return _query(args, "calibrate", request)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    """``drs spectro status``."""
+    return _query(args, "status", {})
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """``drs compare``: per-sample metrics table and plots."""
+    from services.spectro.analysis import compare_files, markdown_table, write_report
+
+    results = compare_files(args.manual, args.auto, manual_stage=args.stage, auto_stage=args.auto_stage,
+                            keep_saturated=args.keep_saturated, manual_fallback=args.stage == "manual")
+    paths = write_report(results, args.out)
+    print(markdown_table(results))
+    print("\n".join(f"{k}: {v}" for k, v in paths.items()))
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    """``drs spectro simulate``: one spectrum of the forward model, processed as the service does."""
+    from services.spectro.figures import simulate_one
+
+    result = simulate_one(args.sample, args.height_mm, args.force_n, xy_mm=(args.x_mm, args.y_mm),
+                          seed=args.seed, noise=not args.no_noise, integration_time_us=args.integration_time_us)
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result) + "\n")
+    print(f"{args.sample} at {args.height_mm} mm, {args.force_n} N: intensity {result['intensity']:.4f}, "
+          f"{len(result['wavelength_nm'])} channels -> {args.json}")
+    return 0
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    """``drs spectro figures``: regenerate the model figures (PNG) into ``--out``."""
+    from services.spectro.figures import write_figures
+
+    for path in write_figures(args.out, seed=args.seed):
+        print(path)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """``drs bench spectro``."""
+    from services.spectro.bench import run_bench
+
+    emit_json(run_bench(duration_s=args.duration_s, rate_hz=args.rate_hz), args.json)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``calibrate``, ``compare``, ``spectro`` and ``bench spectro``."""
+    p = sub.add_parser("calibrate", help="take a dark or white reference on the running spectro service")
+    p.add_argument("kind", choices=["dark", "white"], help="dark: light off; white: probe on the Spectralon tile")
+    p.add_argument("--averages", type=int, default=None, help="exposures to average (default: service config)")
+    p.add_argument("--timeout-s", type=float, default=30.0)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("compare", help="compare manual and automatic spectra per sample (seed Table II, Fig. 8)")
+    p.add_argument("--manual", nargs="+", required=True, metavar="FILE", help="recordings of manual scans")
+    p.add_argument("--auto", nargs="+", required=True, metavar="FILE", help="recordings of robotic scans")
+    p.add_argument("--out", default="runs/compare", help="output directory (Markdown, JSON, PNG)")
+    p.add_argument("--stage", default="manual",
+                   help="stage of the manual spectra to use (default manual; 'any' for all)")
+    p.add_argument("--auto-stage", default="scan", help="stage of the automatic spectra to use (default scan)")
+    p.add_argument("--keep-saturated", action="store_true", help="also use spectra flagged saturated")
+    p.set_defaults(func=cmd_compare)
+
+    sp = sub.add_parser("spectro", help="spectrometer tools").add_subparsers(dest="spectro_cmd", required=True,
+                                                                             metavar="CMD")
+    p = sp.add_parser("simulate", help="one processed spectrum from the sim forward model")
+    p.add_argument("--sample", required=True,
+                   choices=["liver_phantom", "stomach_phantom", "rump_steak", "lamb_liver", "table"])
+    p.add_argument("--height-mm", type=float, required=True, help="contact height: 0 standard, < 0 pressed in")
+    p.add_argument("--force-n", type=float, default=0.0, help="contact force, N")
+    p.add_argument("--x-mm", type=float, default=0.0, help="surface point in the sample frame, mm")
+    p.add_argument("--y-mm", type=float, default=0.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--integration-time-us", type=int, default=20000)
+    p.add_argument("--no-noise", action="store_true", help="noise-free detector")
+    p.add_argument("--json", required=True, metavar="FILE")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sp.add_parser("status", help="status of the running spectro service")
+    p.add_argument("--timeout-s", type=float, default=10.0)
+    p.set_defaults(func=cmd_status)
+
+    p = sp.add_parser("figures", help="write the forward-model figures (docs/img/spectro_*.png)")
+    p.add_argument("--out", default="docs/img")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_figures)
+
+    p = add_bench(sub, "spectro", "spectral processing throughput and end-to-end acquisition rate", cmd_bench)
+    p.add_argument("--duration-s", type=float, default=3.0, help="wall seconds of each acquisition run")
+    p.add_argument("--rate-hz", type=float, default=20.0, help="configured acquisition rate")
