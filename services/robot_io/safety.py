@@ -311,7 +311,7 @@ class SafetyLayer:
         cmd = self._cmd
         if cmd is None:
             return np.zeros(3)
-        if now_ns - cmd.rx_ns > self._watchdog_ns:
+        if now_ns - cmd.rx_ns >= self._watchdog_ns:
             log.info("watchdog: no command for %.0f ms, stopping", (now_ns - cmd.rx_ns) / 1e6)
             self._watchdog_tripped = True
             self._cmd = None

@@ -33,7 +33,7 @@ def test_watchdog_zeroes_velocity_after_100_ms_of_robot_time():
     out = s.command(ms_to_ns(99), TIP, 0.0)
     np.testing.assert_allclose(out.vel_m_s, [0.005, 0, 0])
     assert out.mode == RobotMode.SERVO
-    out = s.command(ms_to_ns(101), TIP, 0.0)
+    out = s.command(ms_to_ns(100), TIP, 0.0)
     np.testing.assert_array_equal(out.vel_m_s, 0.0)
     assert out.mode == RobotMode.IDLE and "watchdog" in out.faults
     assert s.offer_twist(tw([0.005, 0, 0], seq=1, stamp_ns=ms_to_ns(150)), ms_to_ns(150)) is None
