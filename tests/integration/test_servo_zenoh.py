@@ -1,0 +1,122 @@
+"""servo over real Zenoh on loopback: the fake plant (as robot_io + perception) in one session,
+the servo service in another, and the user's tools: ``drs line --wait`` in-process and the
+``zenoh`` command-line client with the ``drs`` codec as subprocesses. Each test uses its own key
+prefix and explicit endpoints with multicast scouting off."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.bus import BusConfig, ZenohBus
+from common.keys import Keys
+from common.rate import WallRate
+from common.schemas import Stage
+from services.servo.config import ServoConfig
+from services.servo.jacobian.analytic import AnalyticJacobian
+from services.servo.plant import FakePlant, PlantConfig, PlantNode
+from services.servo.service import bootstrap
+from tests.conftest import free_port, wait_for
+
+pytestmark = pytest.mark.integration
+ZENOH = shutil.which("zenoh") or str(Path(sys.executable).parent / "zenoh")
+
+
+class System:
+    """Plant node (paced at real time) and servo service, each on its own Zenoh session."""
+
+    def __init__(self) -> None:
+        port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.keys = Keys(f"drstest{port}")
+        self.plant = FakePlant(PlantConfig(seed=1, start_pos_m=[0.6, 0.0, 0.108]))
+        self.plant_bus = ZenohBus(BusConfig(listen=[self.endpoint]))
+        self.servo_bus = ZenohBus(BusConfig(connect=[self.endpoint]))
+        self.node = PlantNode(self.plant, self.plant_bus, self.keys)
+        cam = self.plant.camera
+        est = AnalyticJacobian(cam, float(cam.depth_m(np.array([[0.6, 0.0, 0.1]]))[0]))
+        self.svc = bootstrap(ServoConfig(), bus=self.servo_bus, estimator=est, keys=self.keys)
+        self.stop = threading.Event()
+        self.threads = [threading.Thread(target=self._plant_loop, daemon=True),
+                        threading.Thread(target=self.svc.run, args=(self.stop,), daemon=True)]
+        for t in self.threads:
+            t.start()
+
+    def _plant_loop(self) -> None:
+        rate = WallRate(1.0 / self.plant.cfg.step_s)
+        while not self.stop.is_set():
+            self.node.advance(self.plant.cfg.step_s)
+            rate.sleep()
+
+    def line_px(self, a: list[float], b: list[float]) -> tuple[list[float], list[float]]:
+        cam = self.plant.camera
+        return ([round(float(x), 1) for x in cam.project(np.array(a))],
+                [round(float(x), 1) for x in cam.project(np.array(b))])
+
+    def close(self) -> None:
+        self.stop.set()
+        for t in self.threads:
+            t.join(timeout=5)
+        self.svc.close()
+        self.servo_bus.close()
+        self.plant_bus.close()
+
+
+@pytest.fixture
+def system():
+    s = System()
+    try:
+        wait_for(lambda: s.svc.controller.robot is not None and s.svc.controller.robot_alive, 10,
+                 what="servo sees robot state and robot_io's token")
+        yield s
+    finally:
+        s.close()
+
+
+@pytest.mark.timeout(120)
+def test_drs_line_wait_scans_to_done(system: System, capsys, monkeypatch) -> None:
+    from drs_scan.cli import main
+
+    start, end = system.line_px([0.6, 0.0, 0.1], [0.608, 0.0, 0.1])
+    argv = ["--connect", system.endpoint, "line", *map(str, start + end), "--speed-mm-s", "5",
+            "--id", "int-1", "--wait", "--timeout-s", "40"]
+    monkeypatch.setenv("DRS_KEY_PREFIX", system.keys.prefix)
+    rc = main(argv)
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    assert rc == 0, lines
+    assert lines[-1]["outcome"] == Stage.DONE and lines[-1]["line_id"] == "int-1"
+    assert system.node.twists_received > 30
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not Path(ZENOH).exists(), reason="zenoh-cli not installed")
+def test_zenoh_cli_put_and_subscribe_with_the_drs_codec(system: System) -> None:
+    cfg = ["--connect", system.endpoint, "--cfg", "scouting/multicast/enabled:false"]
+    sub = subprocess.Popen([ZENOH, *cfg, "subscribe", "--decoder", "drs", "-k", f"{system.keys.prefix}/servo/status"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = sub.stdout.readline()  # the subscriber is up once a status arrives (>= 10 Hz)
+        assert json.loads(first)["_schema"] == "drs.ServoStatus"
+        start, end = system.line_px([0.6, 0.0, 0.1], [0.606, 0.0, 0.1])
+        value = json.dumps({"start": start, "end": end, "speed_mm_s": 5, "id": "cli-1"})
+        put = subprocess.run([ZENOH, *cfg, "put", "--encoder", "drs", "-k", system.keys.target, "-v", value],
+                             capture_output=True, text=True, timeout=60)
+        assert put.returncode == 0, put.stderr
+        stages = set()
+        for _ in range(2000):
+            d = json.loads(sub.stdout.readline())
+            if d["line_id"] == "cli-1":
+                stages.add(d["stage"])
+            if d["stage"] == Stage.DONE and d["line_id"] == "cli-1":
+                break
+        assert {Stage.APPROACH, Stage.SCAN, Stage.DONE} <= stages
+    finally:
+        sub.terminate()
+        sub.wait(timeout=10)
