@@ -15,12 +15,12 @@ jacobian:
   temperature: 1.0
   light_model: surface
   camera:
-    fx_px: 1100.0
-    fy_px: 1100.0
+    fx_px: 962.6
+    fy_px: 962.6
     cx_px: 320.0
     cy_px: 240.0
-    position_m: [0.6, -0.45, 0.45]
-    look_at_m: [0.6, 0.0, 0.1]
+    position_m: [0.59, -0.4, 0.4]
+    look_at_m: [0.6, 0.0, 0.13]
     depth_m: 0.0
 ibvs:
   gain_zero_per_s: 3.0

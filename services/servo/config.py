@@ -15,14 +15,17 @@ IMAGE_HEIGHT_PX = 480
 class CameraConfig:
     """A configured pinhole scene camera (used by the analytic Jacobian when no calibrated
     model file is given). Pose given as a position and a point the optical axis passes through,
-    world frame (m)."""
+    world frame (m). Defaults: the twin's scene camera as its configuration describes it
+    (vertical field of view 28° over 480 px, so f = 240 / tan(14°) = 962.6 px); a real cell
+    would put its measured camera here, or calibrate one from data (``drs jacobian fit
+    --method analytic``)."""
 
-    fx_px: float = 1100.0
-    fy_px: float = 1100.0
+    fx_px: float = 962.6
+    fy_px: float = 962.6
     cx_px: float = 320.0
     cy_px: float = 240.0
-    position_m: list[float] = field(default_factory=lambda: [0.6, -0.45, 0.45])
-    look_at_m: list[float] = field(default_factory=lambda: [0.6, 0.0, 0.1])
+    position_m: list[float] = field(default_factory=lambda: [0.59, -0.40, 0.40])
+    look_at_m: list[float] = field(default_factory=lambda: [0.60, 0.0, 0.13])
     depth_m: float = 0.0  # estimated depth of the features; 0 = distance position → look_at
 
 

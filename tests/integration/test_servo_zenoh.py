@@ -120,3 +120,27 @@ def test_zenoh_cli_put_and_subscribe_with_the_drs_codec(system: System) -> None:
     finally:
         sub.terminate()
         sub.wait(timeout=10)
+
+
+@pytest.mark.timeout(120)
+def test_service_process_starts_declares_its_token_and_stops_on_sigterm(tmp_path) -> None:
+    import signal
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    prefix = f"drstest{port}"
+    with ZenohBus(BusConfig(listen=[endpoint])) as bus:
+        watch = bus.watch_liveliness(Keys(prefix).alive("servo"))
+        env = {**__import__("os").environ, "DRS_KEY_PREFIX": prefix}
+        proc = subprocess.Popen([sys.executable, "-m", "services.servo", "--connect", endpoint],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        try:
+            wait_for(watch.alive, 60, what="servo's liveliness token")
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, out
+        assert "servo stopped" in out
+        wait_for(lambda: not watch.alive(), 10, what="token withdrawn")
