@@ -37,7 +37,7 @@ safety:
   workspace_min_m: [0.3, -0.4, 0.0]
   workspace_max_m: [0.9, 0.4, 0.6]
   workspace_brake_s: 0.05
-  force_limit_n: 5.0       # protective stop + retract above this contact force
+  force_limit_n: 3.0       # protective stop + retract above this contact force (1 N ~ 32 kPa on the probe)
   retract_mm: 10.0
   retract_speed_m_s: 0.01
   require_servo_liveliness: true   # false for tests and data generation

@@ -24,6 +24,7 @@ controller as servo's twists.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -202,11 +203,21 @@ def _tremor(p: HandheldParams, rng: np.random.Generator, n: int, dt: float) -> n
     return out
 
 
-def make_trajectory(start_m: np.ndarray, end_m: np.ndarray, current_tip_m: np.ndarray,
-                    params: HandheldParams, seed: int) -> HandheldTrajectory:
-    """Generate the hand trajectory for a scan from ``start_m`` to ``end_m`` (world, m; their z is
-    the standard contact plane) starting at ``current_tip_m``. Deterministic for ``seed``.
+def _follow_surface(xy: np.ndarray, surface_z: Callable[[float, float], float], every: int) -> np.ndarray:
+    """Surface height (m) below each (x, y) row, evaluated every ``every`` samples and interpolated."""
+    idx = np.unique(np.append(np.arange(0, len(xy), every), len(xy) - 1))
+    z = np.array([surface_z(float(xy[i, 0]), float(xy[i, 1])) for i in idx])
+    return np.interp(np.arange(len(xy)), idx, z)
 
+
+def make_trajectory(start_m: np.ndarray, end_m: np.ndarray, current_tip_m: np.ndarray,
+                    params: HandheldParams, seed: int,
+                    surface_z: Callable[[float, float], float] | None = None) -> HandheldTrajectory:
+    """Generate the hand trajectory for a scan from ``start_m`` to ``end_m`` (world, m) starting at
+    ``current_tip_m``. Deterministic for ``seed``.
+
+    The contact plane is the straight line between the two points' z, or, with ``surface_z``
+    (rest surface height below (x, y), m), the surface itself: the hand follows it by feel.
     Raises ``ValueError`` for a line shorter than 1 mm or non-finite points.
     """
     start, end, cur = (np.asarray(v, dtype=float).reshape(3) for v in (start_m, end_m, current_tip_m))
@@ -240,6 +251,9 @@ def make_trajectory(start_m: np.ndarray, end_m: np.ndarray, current_tip_m: np.nd
     height = ramp * (p.contact_offset_mm / 1000.0 + _ou(rng, n, dt, p.height_tau_s, p.height_sd_mm / 1000.0)
                      + _excursions(p, rng, n, dt))
     scan_pos = start + np.outer(s, u) + np.outer(drift, lateral) + np.outer(height, up)
+    if surface_z is not None:  # contact plane = the surface under the hand, not the chord
+        chord_z = start[2] + s * u[2]
+        scan_pos[:, 2] += _follow_surface(scan_pos, surface_z, max(int(0.01 * p.sample_rate_hz), 1)) - chord_z
     lift_pos = _min_jerk(scan_pos[-1], scan_pos[-1] + up * p.lift_off_mm / 1000.0, lead_speed, dt)
     pos = np.concatenate([lead_pos, scan_pos, lift_pos])
     phase = np.array([LEAD_IN] * len(lead_pos) + [SCAN] * n + [LIFT] * len(lift_pos))

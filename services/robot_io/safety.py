@@ -69,7 +69,7 @@ class SafetyConfig:
     """Upper corner of the tip workspace box (world, m)."""
     workspace_brake_s: float = 0.05
     """Near a wall the outward speed is limited to distance / this time (a soft wall, no overshoot)."""
-    force_limit_n: float = 5.0
+    force_limit_n: float = 3.0
     """External contact force (N, +z) that triggers a protective stop."""
     retract_mm: float = 10.0
     """Retract distance straight up after a protective stop (mm)."""

@@ -319,6 +319,10 @@ class RobotIoService:
             raise ValidationError(f"surface height unknown on the {self.cfg.backend} backend: give z")
         return float(fn(x, y))
 
+    def _surface_fn(self) -> Callable[[float, float], float] | None:
+        target = self.twin if self.twin is not None else self.arm
+        return getattr(target, "surface_z_m", None)
+
     def _check_in_workspace(self, pos: np.ndarray) -> None:
         lo, hi = np.asarray(self.cfg.safety.workspace_min_m), np.asarray(self.cfg.safety.workspace_max_m)
         if np.any(pos < lo) or np.any(pos > hi):
@@ -351,7 +355,10 @@ class RobotIoService:
         return np.array([p[0], p[1], z])
 
     def _cmd_handheld(self, args: dict[str, Any]) -> dict[str, Any]:
-        """handheld {start: [x, y(, z)], end: [...], seed?: int, params?: {...}} or {cancel: true}."""
+        """handheld {start: [x, y(, z)], end: [...], seed?: int, params?: {...}} or {cancel: true}.
+
+        Without z the hand follows the rest surface between the points; with z it follows the
+        straight line between them."""
         if args.get("cancel"):
             was = self.handheld is not None
             self._end_handheld("cancelled by request")
@@ -360,7 +367,9 @@ class RobotIoService:
             raise ValidationError("e-stop engaged")
         if self.safety.pstop is not None:
             raise ValidationError("protective stop latched: send clear first")
-        start, end = self._line_point(_point(args, "start")), self._line_point(_point(args, "end"))
+        start_arg, end_arg = _point(args, "start"), _point(args, "end")
+        start, end = self._line_point(start_arg), self._line_point(end_arg)
+        follow = len(start_arg) == 2 and len(end_arg) == 2  # no z given: follow the surface
         for p in (start, end):
             self._check_in_workspace(p)
         seed = _integer(args, "seed", self.seed)
@@ -368,7 +377,8 @@ class RobotIoService:
         if not isinstance(overrides, dict):
             raise ValidationError("params must be a mapping of HandheldParams fields")
         params = from_dict(HandheldParams, {**dataclasses.asdict(self.cfg.handheld), **overrides})
-        traj = make_trajectory(start, end, self.arm.tip_pose()[0], params, seed)
+        traj = make_trajectory(start, end, self.arm.tip_pose()[0], params, seed,
+                               surface_z=self._surface_fn() if follow else None)
         self._end_handheld("replaced by a new hand-held run")
         self.handheld = HandheldDriver(traj, params.tracking_gain_1_s)
         self.handheld_result = {}

@@ -63,6 +63,20 @@ def test_scan_phase_speed_drift_and_height_stay_in_the_modelled_ranges(seed):
     assert np.abs(np.diff(hand[:, 2])).max() < 1e-4  # smooth: no jumps in the hand path
 
 
+def test_hand_follows_an_uneven_surface_when_given_one():
+    def bumps(x: float, y: float) -> float:
+        return 0.10 + 0.004 * np.sin(2 * np.pi * y / 0.03)
+
+    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=0.0)
+    traj = make_trajectory(START, END, CUR, p, 5, surface_z=bumps)
+    scan = traj.phase == SCAN
+    hand = traj.pos_m[scan] - traj.tremor_m[scan]
+    below = np.array([bumps(x, y) for x, y in hand[:, :2]])
+    np.testing.assert_allclose(hand[:, 2], below, atol=2e-5)  # on the surface, not the chord
+    flat = make_trajectory(START, END, CUR, p, 5)
+    np.testing.assert_allclose((flat.pos_m - flat.tremor_m)[flat.phase == SCAN, 2], 0.10, atol=1e-9)
+
+
 def test_rejects_degenerate_lines():
     with pytest.raises(ValueError, match="too short"):
         make_trajectory(START, START + 1e-4, CUR, HandheldParams(), 0)
