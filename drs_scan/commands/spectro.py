@@ -72,7 +72,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``drs spectro simulate``: one spectrum of the forward model, processed as the service does."""
-    from services.spectro.figures import simulate_one
+    from services.spectro.scenarios import simulate_one
 
     result = simulate_one(args.sample, args.height_mm, args.force_n, xy_mm=(args.x_mm, args.y_mm),
                           seed=args.seed, noise=not args.no_noise, integration_time_us=args.integration_time_us)

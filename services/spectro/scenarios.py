@@ -161,7 +161,8 @@ def scripted_session(path: str | Path, sample_id: str, trajectory: Trajectory, d
         try:
             for msg in _script(sample_id, trajectory, duration_s, stage, line_id, state_hz, truth_hz):
                 bus.publish(_key_of(keys, msg), msg)
-                svc.poll_once(0.0)
+                if isinstance(msg, RobotState):  # the last message of each tick
+                    svc.poll_once(0.0)
         finally:
             svc.close()
     return [decode(rx.payload, Spectrum) for rx in spectra_in.drain()]
