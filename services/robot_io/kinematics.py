@@ -137,7 +137,7 @@ def quat_wxyz(rot: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def rotation_from_quat_wxyz(q: np.ndarray) -> np.ndarray:
+def rotation_from_quat_wxyz(q: np.ndarray | list[float]) -> np.ndarray:
     """Rotation matrix of a unit quaternion (w, x, y, z)."""
     w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
     return np.array([
