@@ -219,7 +219,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         tick_s: list[float] = []
         for i, (start, a, b) in enumerate(trials):
             plant = FakePlant(PlantConfig(seed=i, start_pos_m=start))
-            ctl = ServoController(ServoConfig(), est, wall_clock=lambda p=plant: p.t_ns / 1e9)
+            ctl = ServoController(ServoConfig(), est, wall_clock=plant_clock(plant))
             ctl.set_robot_alive(True)
             p0, p1 = plant.camera.project(a), plant.camera.project(b)
             t0 = time.perf_counter()
@@ -248,6 +248,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         }
     emit_json(out, args.json)
     return 0
+
+
+def plant_clock(plant: Any) -> Any:
+    """The fake plant's clock as a wall clock (the benchmark runs in lock-step)."""
+    return lambda: plant.t_ns / 1e9
 
 
 # ---------------------------------------------------------------------------- registration

@@ -382,10 +382,10 @@ class ServoController:
 
     def _retract(self) -> np.ndarray | None:
         c = self.cfg.stages
-        rs = self.robot
-        done = rs is None or self._retract_z0 is None
-        if not done:
-            risen = (float(rs.tip_pos_m[2]) - self._retract_z0) * 1000.0
+        rs, z0 = self.robot, self._retract_z0
+        done = True
+        if rs is not None and z0 is not None:
+            risen = (float(rs.tip_pos_m[2]) - z0) * 1000.0
             done = risen >= c.retract_mm or age_s(self.now_ns(), self._stage_since_ns) > c.retract_timeout_s
         if done:
             self._set_stage(self._outcome, self.reason)

@@ -75,7 +75,7 @@ class FakePlant:
         self._next_state_ns = 0
         self._next_feat_ns = 0
         self._pending: list[tuple[int, object]] = []  # (deliver at, message)
-        self._seq = collections.Counter()
+        self._seq: collections.Counter[str] = collections.Counter()
         self.last_cmd_seq = -1
 
     # -------------------------------------------------------------- world

@@ -75,16 +75,16 @@ class Explorer:
     def start(self) -> tuple[float, float, float]:
         """A start (x_m, y_m, height_mm)."""
         c = self.cfg
-        return (float(self.rng.uniform(*c.x_m)), float(self.rng.uniform(*c.y_m)),
-                float(self.rng.uniform(*c.height_mm)))
+        return (float(self.rng.uniform(c.x_m[0], c.x_m[1])), float(self.rng.uniform(c.y_m[0], c.y_m[1])),
+                float(self.rng.uniform(c.height_mm[0], c.height_mm[1])))
 
     def segment(self, pos_m: np.ndarray, surface_z_m: float) -> tuple[np.ndarray, float]:
         """A velocity (m/s) and duration (s) that keep the tip in the box."""
         c = self.cfg
         d = self.rng.normal(size=3) * np.array([1.0, 1.0, c.vertical_share])
         d /= np.linalg.norm(d)
-        v = d * self.rng.uniform(*c.speed_m_s)
-        dur = float(self.rng.uniform(*c.segment_s))
+        v = d * float(self.rng.uniform(c.speed_m_s[0], c.speed_m_s[1]))
+        dur = float(self.rng.uniform(c.segment_s[0], c.segment_s[1]))
         end = np.asarray(pos_m, float) + v * dur
         h_end_mm = (end[2] - surface_z_m) * 1000.0
         lo = np.array([c.x_m[0], c.y_m[0], c.height_mm[0]])

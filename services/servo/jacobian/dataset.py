@@ -89,7 +89,7 @@ class JacobianData:
         for k, v in (meta or {}).items():
             arrays[f"meta_{k}"] = np.array(str(v))
         with p.open("wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]
         return p
 
     @classmethod

@@ -43,7 +43,7 @@ def save_estimator(est: InverseJacobian, path: str | Path, meta: dict[str, Any] 
     for k, v in (meta or {}).items():
         arrays[f"meta_{k}"] = np.array(str(v))
     with p.open("wb") as fh:
-        np.savez(fh, method=np.array(est.method), format_version=np.array(FORMAT_VERSION), **arrays)
+        np.savez(fh, method=np.array(est.method), format_version=np.array(FORMAT_VERSION), **arrays)  # type: ignore[arg-type]
     return p
 
 
