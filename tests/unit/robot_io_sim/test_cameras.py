@@ -1,0 +1,134 @@
+"""Cameras and perception labels: truth pixels, light spot, tip box, wrist images vs height."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.robot_io.sim import MujocoTwin
+
+from .conftest import above
+
+
+def test_frames_have_the_configured_shapes_and_types(twin: MujocoTwin) -> None:
+    scene, wrist = twin.cameras["scene"], twin.cameras["wrist"]
+    rgb, grey = scene.grab(), wrist.grab()
+    assert rgb.shape == (scene.height, scene.width, 3) == (480, 640, 3) and rgb.dtype == np.uint8
+    assert grey.shape == (wrist.height, wrist.width) == (120, 160) and grey.dtype == np.uint8
+
+
+def test_async_frame_shows_the_state_at_submission(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "rump_steak", 20.0))
+    future = twin.cameras["wrist"].submit()
+    stamp = twin.time_ns()
+    for _ in range(10):  # physics runs on while the frame renders
+        twin.step()
+    frame = future.result(timeout=30)
+    assert frame.stamp_ns == stamp
+    twin.place_tip(above(twin, "rump_steak", 20.0))
+    assert np.array_equal(frame.image, twin.cameras["wrist"].grab())
+
+
+def test_projection_centre_and_behind_camera(twin: MujocoTwin) -> None:
+    m, d = twin.model, twin.data
+    cam = m.camera("scene").id
+    pos, rot = d.cam_xpos[cam], d.cam_xmat[cam].reshape(3, 3)
+    ahead, behind = pos - rot[:, 2] * 0.5, pos + rot[:, 2] * 0.5
+    px = twin.project_scene_px(np.vstack([ahead, behind]))
+    np.testing.assert_allclose(px[0], [319.5, 239.5], atol=1e-9)
+    assert np.all(np.isnan(px[1]))
+
+
+@pytest.mark.parametrize("sample_id", ["liver_phantom", "lamb_liver"])
+def test_truth_pixels_match_what_is_rendered(twin: MujocoTwin, sample_id: str) -> None:
+    twin.place_tip(above(twin, sample_id, 5.0, dx_m=0.01, dy_m=-0.01))
+    truth = twin.truth()
+    labels = twin.scene_labels()
+    assert labels.tip_box_px is not None
+    u0, v0, u1, v1 = labels.tip_box_px
+    tip_u, tip_v = truth.tip_px
+    assert u0 < tip_u < u1 and abs(tip_u - (u0 + u1) / 2) < 1.5
+    assert 0.0 <= v1 - tip_v <= 6.0  # the tube's end face, seen from above, lies just below the axis point
+    vs, us = np.nonzero(labels.light_mask)
+    np.testing.assert_allclose([us.mean(), vs.mean()], truth.light_px, atol=2.0)
+    np.testing.assert_allclose(twin.project_scene_px(np.array(truth.light_pos_m))[0], truth.light_px)
+
+
+def test_light_spot_is_visible_in_the_scene_near_the_tip(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "rump_steak", 40.0))  # probe and spot well away from the liver phantom
+    dark = twin.cameras["scene"].grab().astype(float).sum(axis=2)
+    for height_mm in (20.0, 0.0, -5.0):
+        twin.place_tip(above(twin, "liver_phantom", height_mm))
+        truth = twin.truth()
+        image = twin.cameras["scene"].grab().astype(float).sum(axis=2)
+        mask = twin.scene_light_mask()
+        vs, us = np.nonzero(mask)
+        assert mask.sum() > 50
+        # the spot surrounds the point where the probe axis meets the surface, near the tip
+        assert np.hypot(us - truth.light_px[0], vs - truth.light_px[1]).min() < 3.0
+        # ... which is the tip itself at the contact plane and ~1 px per mm of height away from it
+        assert np.hypot(*(np.array(truth.light_px) - truth.tip_px)) < 2.0 * abs(height_mm) + 1.0
+        assert image[mask].mean() > dark[mask].mean() + 60  # brighter than the same tissue unlit
+
+
+def test_light_mask_is_occluded_by_the_probe(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "rump_steak", 15.0))
+    mask = twin.scene_light_mask()
+    box = twin.tip_box_px()
+    assert box is not None
+    u0, v0, u1, v1 = (int(round(b + 0.5)) for b in box)
+    assert not mask[v0:v1, u0:u1].any() or mask[v0:v1, u0:u1].mean() < 0.2
+
+
+def test_tip_box_hidden_when_pressed_deep(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "lamb_liver", -12.0))
+    assert twin.tip_box_px() is None  # the last 10 mm of the tube are inside the tissue
+
+
+def _wrist_sweep(twin: MujocoTwin, sample_id: str, heights_mm: np.ndarray) -> np.ndarray:
+    frames = []
+    for h in heights_mm:
+        twin.place_tip(above(twin, sample_id, float(h), dx_m=-0.005, dy_m=0.004))
+        frames.append(twin.cameras["wrist"].grab().astype(float))
+    return np.array(frames)
+
+
+@pytest.mark.parametrize("sample_id", ["rump_steak", "liver_phantom"])
+def test_wrist_images_change_visibly_and_monotonically_with_height(twin: MujocoTwin, sample_id: str) -> None:
+    heights = np.arange(-10.0, 40.01, 2.5)
+    frames = _wrist_sweep(twin, sample_id, heights)
+    n = len(frames)
+    diff = np.array([[np.abs(frames[i] - frames[j]).mean() for j in range(n)] for i in range(n)])
+    off_diagonal = diff[~np.eye(n, dtype=bool)]
+    assert off_diagonal.min() > 0.5  # every pair of heights 2.5 mm or more apart is distinguishable (DN)
+    # neighbouring heights are more alike than distant ones
+    assert all(diff[i, i + 1] < diff[i, min(i + 8, n - 1)] for i in range(n - 8))
+    # the lit region's mean image row moves steadily (the spot slides along the probe axis)
+    rows = []
+    for frame in frames:
+        vs, _ = np.nonzero(frame > np.median(frame) + 25)
+        rows.append(vs.mean())
+    ranks = np.argsort(np.argsort(rows))
+    spearman = np.corrcoef(ranks, np.arange(n))[0, 1]
+    assert spearman > 0.98
+
+
+def test_wrist_spot_grows_and_dims_out_of_contact(twin: MujocoTwin) -> None:
+    frames = _wrist_sweep(twin, "lamb_liver", np.array([5.0, 20.0, 40.0]))
+    peaks = [f.max() for f in frames]
+    lit = [(f > np.median(f) + 15).sum() for f in frames]
+    assert peaks[0] > peaks[1] > peaks[2]
+    assert lit[0] < lit[2]
+
+
+def test_randomize_changes_the_scene_and_reset_restores_it(twin: MujocoTwin) -> None:
+    point = np.array([[0.6, 0.0, 0.07]])
+    px0, img0 = twin.project_scene_px(point), twin.cameras["scene"].grab()
+    twin.randomize(np.random.default_rng(7))
+    px1, img1 = twin.project_scene_px(point), twin.cameras["scene"].grab()
+    shift = np.linalg.norm(px1 - px0)
+    assert 0.05 < shift < 15.0  # a few mm / tenths of a degree of camera jitter
+    assert np.abs(img1.astype(float) - img0).mean() > 1.0
+    twin.reset()
+    np.testing.assert_allclose(twin.project_scene_px(point), px0)
+    assert np.array_equal(twin.cameras["scene"].grab(), img0)
