@@ -90,6 +90,7 @@ safety:
   robot_lost_s: 0.3
   robot_lost_wall_s: 1.0
   require_robot_liveliness: true
+  clock_jump_s: 1.0
 targets:
   min_length_px: 5.0
   min_speed_mm_s: 0.5

@@ -164,7 +164,9 @@ class SafetyConfig:
     Features/height older than ``hold_after_s`` → hold (zero twist); older than
     ``abort_after_s`` → abort and retract. No RobotState for ``robot_lost_s`` of robot time (or
     ``robot_lost_wall_s`` of wall time: the robot clock itself stopped), or robot_io's
-    liveliness token gone → stop commanding and abort (no retract possible).
+    liveliness token gone → stop commanding and abort (no retract possible). A RobotState
+    stamped ``clock_jump_s`` behind the previous one is a robot clock restart (reset); perception
+    stamps that far ahead of the robot state are ignored.
     """
 
     hold_after_s: float = 0.2
@@ -172,6 +174,7 @@ class SafetyConfig:
     robot_lost_s: float = 0.3
     robot_lost_wall_s: float = 1.0
     require_robot_liveliness: bool = True
+    clock_jump_s: float = 1.0  # a RobotState this far behind the last = robot clock restart
 
 
 @dataclass

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.clock import RobotClock, age_s, ns_to_s
+from common.clock import RobotClock, age_s, ns_to_s, s_to_ns
 from common.errors import DrsError
 from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
 
@@ -93,6 +93,7 @@ class ServoController:
         self.reason = ""
         self.line: Line | None = None
         self.rejected = 0
+        self.implausible = 0  # perception stamps far ahead of the robot clock (ignored)
         self.notice = ""  # the last refused target's reason (shown while there is no other reason)
         self.features: Features | None = None  # latest valid
         self.height: Height | None = None  # latest valid
@@ -114,7 +115,16 @@ class ServoController:
     # ------------------------------------------------------------------ inputs
 
     def observe_robot_state(self, rs: RobotState) -> None:
-        """A RobotState (advances the robot clock; e-stop/protective stop abort the line)."""
+        """A RobotState (advances the robot clock; e-stop/protective stop abort the line).
+
+        A stamp more than ``safety.clock_jump_s`` behind the last one is a restart of the robot
+        clock (robot_io reset): servo forgets its clock and inputs, and aborts an active line."""
+        jump = s_to_ns(self.cfg.safety.clock_jump_s)
+        if self.robot is not None and rs.stamp_ns < self.robot.stamp_ns - jump:
+            log.warning("robot clock restarted (%d ns -> %d ns)", self.robot.stamp_ns, rs.stamp_ns)
+            self.clock.reset()
+            self.features = self.height = None
+            self.abort("robot clock restarted (robot_io reset)", retract=False)
         self.clock.observe(rs.stamp_ns)
         self.robot = rs
         self.robot_wall_s = self.wall_clock()
@@ -128,7 +138,11 @@ class ServoController:
                 self.abort("robot switched to hand-held mode", retract=False)
 
     def observe_features(self, f: Features) -> None:
-        """Features from perception; only valid ones (both tip and light) are used for control."""
+        """Features from perception; only valid ones (both tip and light) are used for control.
+        Features stamped far ahead of the robot state (from before a robot clock restart) are
+        ignored and counted in ``implausible``."""
+        if not self._plausible(f.stamp_ns):
+            return
         self.clock.observe(f.stamp_ns)
         px = f.tip_px + f.light_px
         usable = f.tip_valid and f.light_valid and len(px) == 4 and _finite(px)
@@ -138,8 +152,15 @@ class ServoController:
 
     def observe_height(self, h: Height) -> None:
         """Contact height from perception (valid, finite ones are used)."""
-        if h.valid and math.isfinite(h.height_mm) and (self.height is None or h.stamp_ns >= self.height.stamp_ns):
+        newer = self.height is None or h.stamp_ns >= self.height.stamp_ns
+        if self._plausible(h.stamp_ns) and h.valid and math.isfinite(h.height_mm) and newer:
             self.height = h
+
+    def _plausible(self, stamp_ns: int) -> bool:
+        if self.robot is not None and stamp_ns > self.robot.stamp_ns + s_to_ns(self.cfg.safety.clock_jump_s):
+            self.implausible += 1
+            return False
+        return True
 
     def set_robot_alive(self, alive: bool) -> None:
         """robot_io's liveliness token (ignored when not required by config)."""

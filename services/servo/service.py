@@ -212,6 +212,7 @@ class ServoService:
             "twists": self.twist_seq,
             "rejected_payloads": dict(self.decoder.counts),
             "robot_alive": ctl.robot_alive,
+            "implausible_stamps": ctl.implausible,
             "active": ctl.stage in ACTIVE,
             "stage_terminal": ctl.stage in (Stage.DONE, Stage.ABORTED),
         }

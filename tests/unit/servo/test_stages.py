@@ -290,3 +290,23 @@ def test_status_reports_stage_errors_and_beta(fd: Feeder) -> None:
     assert st.height_err_mm == pytest.approx(8.0)
     assert 0.2 < st.beta < 1.0
     assert st.stamp_ns == fd.t_ns
+
+
+def test_robot_clock_restart_aborts_and_old_features_are_ignored(fd: Feeder) -> None:
+    fd.t_ns = s_to_ns(100.0)
+    fd.run(0.5)
+    fd.submit()
+    fd.run(0.2)
+    old_stamp = fd.t_ns
+    fd.t_ns = 0  # robot_io reset: its clock starts again
+    fd.features_on = False
+    fd.step()
+    assert fd.stage == Stage.ABORTED and "clock restarted" in fd.ctl.reason
+    assert fd.ctl.now_ns() == fd.t_ns
+    late = Features(old_stamp, 0, START, START, [0.0] * 4, [0.0] * 4, True, True)  # from before the reset
+    fd.ctl.observe_features(late)
+    assert fd.ctl.features is None and fd.ctl.implausible == 1
+    assert fd.ctl.now_ns() == fd.t_ns
+    fd.features_on = True
+    fd.run(0.2)
+    assert fd.submit(line_id="after-reset") is None
