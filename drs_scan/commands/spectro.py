@@ -63,7 +63,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from services.spectro.analysis import compare_files, markdown_table, write_report
 
     results = compare_files(args.manual, args.auto, manual_stage=args.stage, auto_stage=args.auto_stage,
-                            keep_saturated=args.keep_saturated, manual_fallback=args.stage == "manual")
+                            keep_saturated=args.keep_saturated, manual_fallback=args.stage == "manual",
+                            grid_step_nm=args.grid_step_nm)
     paths = write_report(results, args.out)
     print(markdown_table(results))
     print("\n".join(f"{k}: {v}" for k, v in paths.items()))
@@ -116,6 +117,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stage of the manual spectra to use (default manual; 'any' for all)")
     p.add_argument("--auto-stage", default="scan", help="stage of the automatic spectra to use (default scan)")
     p.add_argument("--keep-saturated", action="store_true", help="also use spectra flagged saturated")
+    p.add_argument("--grid-step-nm", type=float, default=None,
+                   help="resample onto a uniform grid first (default: the device's pixels)")
     p.set_defaults(func=cmd_compare)
 
     sp = sub.add_parser("spectro", help="spectrometer tools").add_subparsers(dest="spectro_cmd", required=True,

@@ -150,18 +150,34 @@ def filter_stage(spectra: list[Spectrum], stage: str | None, fallback_all: bool 
     return chosen
 
 
+def uniform_grid(spectra: list[Spectrum], step_nm: float) -> np.ndarray:
+    """A grid of ``step_nm`` over the wavelength range all ``spectra`` cover."""
+    lo = max(float(np.min(s.wavelength_nm)) for s in spectra)
+    hi = min(float(np.max(s.wavelength_nm)) for s in spectra)
+    if step_nm <= 0 or hi - lo < step_nm:
+        raise AnalysisError(f"cannot build a {step_nm} nm grid over {lo:.1f}-{hi:.1f} nm")
+    return np.arange(np.ceil(lo / step_nm) * step_nm, hi + 1e-9, step_nm)
+
+
 def compare(manual: list[Spectrum], auto: list[Spectrum], *, manual_stage: str | None = "manual",
             auto_stage: str | None = "scan", keep_saturated: bool = False,
-            manual_fallback: bool = True) -> list[SampleComparison]:
-    """Per-sample comparison of manual and automatic spectra (samples in both sets, sorted)."""
+            manual_fallback: bool = True, grid_step_nm: float | None = None) -> list[SampleComparison]:
+    """Per-sample comparison of manual and automatic spectra (samples in both sets, sorted).
+
+    Fingerprints are taken on the first manual spectrum's wavelengths, or with ``grid_step_nm``
+    on a uniform grid (RMSE and σ scale with 1/sqrt(channels), so a common grid makes
+    devices with different pixel counts comparable).
+    """
     m = filter_stage(manual, manual_stage, fallback_all=manual_fallback)
     a = filter_stage(auto, auto_stage)
     if not m:
         raise AnalysisError(f"no manual spectra (stage filter {manual_stage!r})")
     if not a:
         raise AnalysisError(f"no automatic spectra (stage filter {auto_stage!r})")
-    groups_m = group_by_sample(m, keep_saturated=keep_saturated)
-    grid = next(iter(groups_m.values())).wavelength_nm if groups_m else None
+    grid = uniform_grid(m + a, grid_step_nm) if grid_step_nm else None
+    groups_m = group_by_sample(m, grid, keep_saturated=keep_saturated)
+    if grid is None and groups_m:
+        grid = next(iter(groups_m.values())).wavelength_nm
     groups_a = group_by_sample(a, grid, keep_saturated=keep_saturated)
     common = sorted(set(groups_m) & set(groups_a))
     for only in sorted(set(groups_m) ^ set(groups_a)):

@@ -83,6 +83,18 @@ def test_spectra_on_another_grid_are_resampled():
     assert r.rmse < 1e-4
 
 
+def test_a_coarser_common_grid_scales_sigma_by_the_channel_count():
+    mus = _set(15, n=200)
+    (native,) = analysis.compare(_spectra(mus, "manual"), _spectra(mus, "scan"))
+    (coarse,) = analysis.compare(_spectra(mus, "manual"), _spectra(mus, "scan"), grid_step_nm=8.4)
+    n = len(coarse.wavelength_nm)
+    assert np.all(np.diff(coarse.wavelength_nm) == pytest.approx(8.4)) and 25 <= n <= 31
+    ratio = coarse.sigma_manual / native.sigma_manual
+    # unit-norm fingerprints: per-channel values (and their spread) grow as sqrt(N / n); linear
+    # interpolation between two noisy channels averages some noise away (down to 1/sqrt(2))
+    assert 0.7 * np.sqrt(WL.size / n) < ratio < 1.05 * np.sqrt(WL.size / n)
+
+
 def test_report_has_the_seed_table_and_plots(tmp_path):
     m = _spectra(_set(11), "manual", "lamb_liver") + _spectra(_set(12, scale=0.5), "manual", "rump_steak")
     a = _spectra(_set(13), "scan", "lamb_liver") + _spectra(_set(14, scale=0.5), "scan", "rump_steak")
