@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.clock import ns_to_s
+from common.errors import ValidationError
 from common.schemas import Features, Height, RobotState, Stage, Target
 
 from .controller import ServoController
@@ -57,7 +58,7 @@ def run(controller: ServoController, plant: FakePlant, target: Target | None, ma
     if target is not None:
         reason = controller.submit_target(target)
         if reason:
-            raise AssertionError(f"target refused: {reason}")
+            raise ValidationError(f"target refused: {reason}")
     t_end = plant.t_ns + int(max_s * 1e9)
     while plant.t_ns < t_end:
         _step(controller, plant, trace, record=True)
@@ -81,11 +82,10 @@ def _step(controller: ServoController, plant: FakePlant, trace: Trace, record: b
         trace.vel_m_s.append(plant.vel.tolist())
         trace.features_px.append(plant.ideal_features().tolist())
         trace.height_mm.append(plant.height_mm())
-        line = controller.line
-        tgt = line.point(controller._scan.sigma_px) if line is not None and controller.stage == Stage.SCAN \
-            else (line.start if line is not None else np.zeros(2))
+        tgt = controller.target_px()
+        tgt = np.zeros(2) if tgt is None else tgt
         trace.target_px.append([float(tgt[0]), float(tgt[1])])
-        trace.beta.append(controller._beta)
+        trace.beta.append(controller.status(0).beta)
 
 
 def metrics(trace: Trace) -> dict[str, float]:

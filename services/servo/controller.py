@@ -415,6 +415,12 @@ class ServoController:
 
     # ------------------------------------------------------------------ output
 
+    def target_px(self) -> np.ndarray | None:
+        """The current image target (the line start in approach, the moving point in scan)."""
+        if self.line is None:
+            return None
+        return self.line.point(self._scan.sigma_px) if self.stage == Stage.SCAN else self.line.start
+
     def progress(self) -> float:
         """Fraction of the line scanned (0 before and during the approach, 1 at its end)."""
         return float(self._scan.sigma_px / self.line.length_px) if self.line else 0.0
