@@ -144,3 +144,28 @@ def test_service_process_starts_declares_its_token_and_stops_on_sigterm(tmp_path
         assert proc.returncode == 0, out
         assert "servo stopped" in out
         wait_for(lambda: not watch.alive(), 10, what="token withdrawn")
+
+
+@pytest.mark.timeout(60)
+def test_drs_estop_publishes_engage_and_release(capsys, monkeypatch) -> None:
+    from common import codec
+    from common.schemas import EStop
+    from drs_scan.cli import main
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    keys = Keys(f"drstest{port}")
+    monkeypatch.setenv("DRS_KEY_PREFIX", keys.prefix)
+    with ZenohBus(BusConfig(listen=[endpoint])) as bus:
+        box = bus.subscribe(keys.estop, capacity=64)
+        token = bus.declare_token(keys.alive("robot_io"))  # the CLI waits to see robot_io
+        assert main(["--connect", endpoint, "estop", "--reason", "drill"]) == 0
+        got = codec.decode(wait_for(lambda: box.recv(timeout_s=0.1), 10, what="estop").payload, EStop)
+        assert got.engage and got.reason == "drill" and got.source == "drs-cli"
+        box.drain()
+        assert main(["--connect", endpoint, "estop", "--release"]) == 0
+        got = codec.decode(wait_for(lambda: box.recv(timeout_s=0.1), 10, what="release").payload, EStop)
+        assert got.engage is False
+        token.undeclare()
+    out = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    assert [o["estop"] for o in out] == ["engaged", "released"] and out[0]["robot_io_seen"] is True
