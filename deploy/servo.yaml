@@ -17,8 +17,8 @@ jacobian:
   camera:
     fx_px: 962.6
     fy_px: 962.6
-    cx_px: 320.0
-    cy_px: 240.0
+    cx_px: 319.5
+    cy_px: 239.5
     position_m: [0.59, -0.4, 0.4]
     look_at_m: [0.6, 0.0, 0.13]
     depth_m: 0.0

@@ -22,8 +22,8 @@ class CameraConfig:
 
     fx_px: float = 962.6
     fy_px: float = 962.6
-    cx_px: float = 320.0
-    cy_px: float = 240.0
+    cx_px: float = 319.5  # MuJoCo's principal point: the centre of the 640×480 pixel grid
+    cy_px: float = 239.5
     position_m: list[float] = field(default_factory=lambda: [0.59, -0.40, 0.40])
     look_at_m: list[float] = field(default_factory=lambda: [0.60, 0.0, 0.13])
     depth_m: float = 0.0  # estimated depth of the features; 0 = distance position → look_at
