@@ -70,10 +70,14 @@ class SpectralProcessor:
         self._lo = max(int(band[0]) - half, 0)
         self._hi = min(int(band[-1]) + 1 + half, self.pixels)
         self.wavelength_nm = wl[self.band].copy()
+        # with full margins the filter's edge handling only touches discarded points: use the
+        # plain convolution (fast); at a detector edge fit the edge polynomials as scipy does
+        full_margins = self._lo == int(band[0]) - half and self._hi == int(band[-1]) + 1 + half
+        self._mode = "nearest" if full_margins else "interp"
 
     def smooth(self, x: np.ndarray) -> np.ndarray:
-        """Savitzky–Golay along the last axis of (N, L) (edges by polynomial fit, ``mode='interp'``)."""
-        return savgol_filter(x, self.cfg.savgol_window_px, self.cfg.savgol_polyorder, axis=-1, mode="interp")
+        """Savitzky–Golay along the last axis of (N, L) of the band plus its margins."""
+        return savgol_filter(x, self.cfg.savgol_window_px, self.cfg.savgol_polyorder, axis=-1, mode=self._mode)
 
     def mu(self, raw: np.ndarray, dark: np.ndarray, white: np.ndarray) -> np.ndarray:
         """Smoothed ``(R - D) / (W - D)`` on the band, (N, M) for raw (N, P) or (P,)."""

@@ -45,6 +45,16 @@ def test_band_crop_with_margins_equals_smoothing_the_whole_spectrum(proc):
     np.testing.assert_allclose(proc.process(raw, dark, white).mu_drs[0], full, atol=1e-12)
 
 
+def test_a_band_at_the_detector_edge_is_smoothed_like_scipy_interp():
+    wl = np.linspace(468.0, 600.0, 300)  # the band starts at pixel 0: no left margin
+    proc = SpectralProcessor(wl)
+    rng = np.random.default_rng(3)
+    dark, white = np.zeros(300), np.full(300, 1000.0)
+    raw = rng.uniform(100, 900, 300)
+    full = savgol_filter(raw / 1000.0, 21, 3, mode="interp")[proc.band]
+    np.testing.assert_allclose(proc.process(raw, dark, white).mu_drs[0], full, atol=1e-12)
+
+
 def test_batches_equal_one_by_one(proc):
     rng = np.random.default_rng(1)
     dark = np.full(2048, 1000.0)
