@@ -10,7 +10,7 @@ Height-field elevations and texture pixels are filled in after compilation
 (``contype=1``) collides, with the samples and the platform (``conaffinity=1``); the arm and
 the rest of the probe are visual only.
 
-Geom groups: 0 arm and probe, 1 tissue and platform (also the ray-cast group for the surface),
+Geom groups: 0 arm and probe, 1 tissue, platform and table,
 2 light decal, 3 the hidden tip collider.
 """
 
@@ -33,6 +33,8 @@ JOINT_AXES = ("0 0 1", "0 1 0", "0 0 1", "0 -1 0", "0 0 1", "0 1 0", "0 0 1")
 LINK_MASSES_KG = (4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3)
 LINK_RADII_M = (0.075, 0.072, 0.068, 0.066, 0.062, 0.058, 0.045)
 
+PLATFORM_HALF_M = 0.115
+"""Half the edge of the square platform the samples lie on (m)."""
 GROUP_ARM, GROUP_SURFACE, GROUP_DECAL, GROUP_COLLIDER = 0, 1, 2, 3
 HALO_RINGS = 5
 """Number of halo rings in the light decal (plus one core disc and one dimple disc)."""
@@ -85,7 +87,7 @@ def _header(cfg: TwinConfig) -> str:
   <visual>
     <global offwidth="{max(cfg.scene_camera.width_px, cfg.wrist_camera.width_px)}"
             offheight="{max(cfg.scene_camera.height_px, cfg.wrist_camera.height_px)}"/>
-    <quality offsamples="4"/>
+    <quality offsamples="4" numslices="16" numstacks="8" numquads="2"/>
     <map znear="0.004" zfar="4"/>
     <headlight ambient="{_v([lc.headlight_ambient] * 3)}" diffuse="{_v([lc.headlight_diffuse] * 3)}"
                specular="0.05 0.05 0.05"/>
@@ -210,7 +212,8 @@ def _probe(cfg: TwinConfig, indent: str) -> str:
 def _platform_and_samples(cfg: TwinConfig) -> str:
     px, py, pz = cfg.platform_centre_m
     parts = [f"""
-    <geom name="platform" class="contact" type="box" pos="{px} {py} {pz - 0.025}" size="0.115 0.115 0.025"
+    <geom name="platform" class="contact" type="box" pos="{px} {py} {pz - 0.025}"
+          size="{PLATFORM_HALF_M} {PLATFORM_HALF_M} 0.025"
           material="platform" group="{GROUP_SURFACE}" conaffinity="1"/>"""]
     for sid, g in sample_geometry(cfg).items():
         s = cfg.samples[sid]
@@ -251,7 +254,7 @@ def _world(cfg: TwinConfig) -> str:
     <light name="key" pos="{_v(key)}" dir="{_v(key_dir)}" directional="false" castshadow="false"
            diffuse="{_v([lc.key_diffuse] * 3)}" ambient="{_v([lc.key_ambient] * 3)}"
            specular="{_v([lc.key_specular] * 3)}" attenuation="1 0 0" cutoff="60" exponent="1"/>
-    <geom name="table" type="plane" size="1.5 1.5 0.01" material="table"/>{arm_open}{arm_close}
+    <geom name="table" type="plane" size="1.5 1.5 0.01" material="table" group="{GROUP_SURFACE}"/>{arm_open}{arm_close}
 {_platform_and_samples(cfg)}{_decal()}
     <camera name="scene" pos="{_v(sc.pos_m)}" xyaxes="{cam_xy}" fovy="{sc.fovy_deg}"/>
   </worldbody>"""

@@ -82,6 +82,8 @@ class RenderSnapshot:
     decal_pos: np.ndarray
     decal_size: np.ndarray
     decal_rgba: np.ndarray
+    lit_geom_ids: np.ndarray
+    """Decal geoms that form the labelled illuminated area at this instant."""
     visual: VisualParams
 
 

@@ -8,12 +8,15 @@ filtering white noise in the Fourier domain) so a texture repeat other than 1 sh
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .config import SampleConfig
 
-HFIELD_N = 65
-"""Rows = columns of every sample's height field (1.1 mm spacing on a 70 mm block)."""
+HFIELD_N = 41
+"""Rows = columns of every sample's height field: 1.75 mm spacing on a 70 mm block, fine enough
+for the smooth bumps (65 rows doubled the render cost of the wrist camera)."""
 TEXTURE_N = 256
 """Width = height of every sample's texture (0.27 mm per texel on a 70 mm block)."""
 
@@ -94,18 +97,91 @@ def texture_rgb(spec: SampleConfig, seed: int, index: int, n: int = TEXTURE_N) -
     return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
-def bilinear(field: np.ndarray, half_size_m: float, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
-    """Bilinear interpolation of a height field (rows along y) at local coordinates (m).
-
-    Points outside are clamped to the edge. Used for decal placement, not for contact truth
-    (which ray-casts MuJoCo's own triangulation).
-    """
+def triangulated(field: np.ndarray, half_size_m: float, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    """Height-field value (0-1) at local coordinates (m), interpolated on MuJoCo's own
+    triangulation (each cell split along its (r, c)-(r+1, c+1) diagonal), so it agrees with the
+    contact geometry to machine precision. Points outside are clamped to the edge."""
     n = field.shape[0]
     step = 2 * half_size_m / (n - 1)
-    fx = np.clip((np.asarray(x_m) + half_size_m) / step, 0, n - 1 - 1e-9)
-    fy = np.clip((np.asarray(y_m) + half_size_m) / step, 0, n - 1 - 1e-9)
+    fx = np.clip((np.asarray(x_m, dtype=float) + half_size_m) / step, 0, n - 1 - 1e-9)
+    fy = np.clip((np.asarray(y_m, dtype=float) + half_size_m) / step, 0, n - 1 - 1e-9)
     c0, r0 = np.floor(fx).astype(int), np.floor(fy).astype(int)
     tx, ty = fx - c0, fy - r0
     z00, z01 = field[r0, c0], field[r0, c0 + 1]
     z10, z11 = field[r0 + 1, c0], field[r0 + 1, c0 + 1]
-    return (z00 * (1 - tx) + z01 * tx) * (1 - ty) + (z10 * (1 - tx) + z11 * tx) * ty
+    lower = z00 + (z01 - z00) * tx + (z11 - z01) * ty  # triangle (r,c), (r,c+1), (r+1,c+1)
+    upper = z00 + (z10 - z00) * ty + (z11 - z10) * tx  # triangle (r,c), (r+1,c), (r+1,c+1)
+    return np.where(tx >= ty, lower, upper)
+
+
+@dataclass(frozen=True)
+class SurfacePatch:
+    """One sample's rest surface: a height field over a square footprint (world, m)."""
+
+    sample_id: str
+    centre_xy_m: tuple[float, float]
+    half_size_m: float
+    base_z_m: float
+    relief_m: float
+    field: np.ndarray
+
+    def contains(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """bool: (x, y) lies on this patch."""
+        return ((np.abs(np.asarray(x_m) - self.centre_xy_m[0]) <= self.half_size_m)
+                & (np.abs(np.asarray(y_m) - self.centre_xy_m[1]) <= self.half_size_m))
+
+    def height(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """Rest surface height (m) at world (x, y) (clamped at the patch edges)."""
+        local_x = np.asarray(x_m) - self.centre_xy_m[0]
+        local_y = np.asarray(y_m) - self.centre_xy_m[1]
+        return self.base_z_m + self.relief_m * triangulated(self.field, self.half_size_m, local_x, local_y)
+
+
+class SurfaceMap:
+    """The rest surface of the cell: sample patches on a square platform on a table at z = 0."""
+
+    def __init__(self, patches: list[SurfacePatch], platform_centre_m: tuple[float, float, float],
+                 platform_half_m: float) -> None:
+        self.patches = {p.sample_id: p for p in patches}
+        self._platform = (float(platform_centre_m[0]), float(platform_centre_m[1]), float(platform_centre_m[2]))
+        self._platform_half = float(platform_half_m)
+
+    def sample_at(self, x_m: float, y_m: float) -> str:
+        """Id of the sample whose footprint contains (x, y), "" if none."""
+        for sid, patch in self.patches.items():
+            if patch.contains(x_m, y_m):
+                return sid
+        return ""
+
+    def heights(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        """Rest surface height (m) at each (x, y): sample, platform top or table."""
+        x, y = np.broadcast_arrays(np.asarray(x_m, dtype=float), np.asarray(y_m, dtype=float))
+        px, py, pz = self._platform
+        on_platform = (np.abs(x - px) <= self._platform_half) & (np.abs(y - py) <= self._platform_half)
+        z = np.where(on_platform, pz, 0.0)
+        for patch in self.patches.values():
+            inside = patch.contains(x, y)
+            if inside.any():
+                z = np.where(inside, patch.height(x, y), z)
+        return z
+
+    def height(self, x_m: float, y_m: float) -> float:
+        """Rest surface height (m) at one point."""
+        return float(self.heights(np.array(x_m), np.array(y_m)))
+
+    def axis_hit(self, origin_m: np.ndarray, direction: np.ndarray, back_m: float = 0.25,
+                 iterations: int = 8) -> float | None:
+        """Signed distance (m) along the unit ``direction`` from ``origin_m`` to the rest surface
+        (negative: the origin is below it), for a downward-pointing axis; None if the axis points
+        up or does not settle on the surface (fixed-point iteration of t = (z0 - S(xy(t))) / -dz)."""
+        dz = float(direction[2])
+        if dz > -0.2:
+            return None
+        t = 0.0
+        for _ in range(iterations):
+            p = origin_m + direction * t
+            t = (float(origin_m[2]) - self.height(p[0], p[1])) / -dz
+        p = origin_m + direction * t
+        if t < -back_m or abs(p[2] - self.height(p[0], p[1])) > 1e-6:
+            return None
+        return t

@@ -38,14 +38,13 @@ from .config import TwinConfig
 from .ik import IkSolver
 from .light import DecalLayout, decal_layout
 from .render import RenderSnapshot, RenderWorker, SimCamera, VisualParams
-from .surfaces import bilinear
+from .surfaces import SurfaceMap, SurfacePatch
 
 log = logging.getLogger(__name__)
 
 DOWN_ROT = np.diag([-1.0, 1.0, -1.0])
 """Tip rotation pointing straight down (columns: tip x = world -x, y = world y, z = world -z),
 the flange orientation of the home pose."""
-_RAY_GROUPS = np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)
 _DECAL_LAYER_GAP_M = 6e-5
 _DECAL_HALF_THICKNESS_M = 4e-5
 
@@ -94,14 +93,13 @@ class MujocoTwin:
             velocity_rad_s=np.deg2rad(mjcf.JOINT_VELOCITY_LIMITS_DEG_S),
         )
         self.sample_ids = tuple(self.cfg.samples)
-        self.samples = mjcf.sample_geometry(self.cfg)
-        self._fields = {sid: self._field_of(sid) for sid in self.sample_ids}
+        self.surface = SurfaceMap([self._patch(g) for g in mjcf.sample_geometry(self.cfg).values()],
+                                  self.cfg.platform_centre_m, mjcf.PLATFORM_HALF_M)
+        self.samples: dict[str, SurfacePatch] = self.surface.patches
         self._substeps = int(round(self.cfg.control_period_s / self.cfg.physics_dt_s))
         self._period_ns = int(round(self.cfg.control_period_s * 1e9))
         self._ik = IkSolver(self.model, self._tip_site, self._qpos_ids, self._dof_ids,
                             self.limits.lower_rad, self.limits.upper_rad)
-        self._rest = mujoco.MjData(self.model)  # tissue at rest, for ray casts of the rest surface
-        mujoco.mj_kinematics(self.model, self._rest)
         self._defaults = VisualParams.from_model(self.model, 0)
         self._visual = self._defaults
         self.home_q = self._solve_home()
@@ -146,15 +144,14 @@ class MujocoTwin:
         self._decal_geoms = np.array([m.geom(n).id for n in mjcf.DECAL_GEOMS])
         self._slide = {sid: (int(m.jnt_qposadr[m.joint(f"{sid}_slide").id]),
                              int(m.jnt_dofadr[m.joint(f"{sid}_slide").id])) for sid in self.cfg.samples}
-        self._surface_geom = {sid: m.geom(f"{sid}_surface").id for sid in self.cfg.samples}
-        self._geom_sample = {gid: sid for sid, gid in self._surface_geom.items()}
         self._sample_mat = {sid: m.material(f"{sid}_mat").id for sid in self.cfg.samples}
 
-    def _field_of(self, sid: str) -> np.ndarray:
-        hf = self.model.hfield(f"{sid}_hf")
+    def _patch(self, g: mjcf.SampleGeometry) -> SurfacePatch:
+        hf = self.model.hfield(f"{g.sample_id}_hf")
         n = int(hf.nrow[0])
         adr = int(self.model.hfield_adr[hf.id])
-        return self.model.hfield_data[adr:adr + n * n].reshape(n, n).copy()
+        field = self.model.hfield_data[adr:adr + n * n].reshape(n, n).copy()
+        return SurfacePatch(g.sample_id, g.centre_xy_m, g.half_size_m, g.base_z_m, g.relief_m, field)
 
     def _solve_home(self) -> np.ndarray:
         target = np.asarray(self.cfg.platform_centre_m) + np.array([0.0, 0.0, self.cfg.home_height_m])
@@ -326,18 +323,13 @@ class MujocoTwin:
         d.time = t0
 
     def surface_z_m(self, x_m: float, y_m: float) -> float:
-        """Rest height of the surface below (x, y) (tissue, platform or table), m."""
-        geom = np.array([-1], dtype=np.int32)
-        dist = mujoco.mj_ray(self.model, self._rest, np.array([x_m, y_m, 1.0]), np.array([0.0, 0.0, -1.0]),
-                             _RAY_GROUPS, 1, -1, geom)
-        return 1.0 - dist if dist >= 0 else 0.0
+        """Rest height of the surface below (x, y) (tissue, platform or table), m; on a sample it
+        is interpolated on the same triangles MuJoCo collides with."""
+        return self.surface.height(x_m, y_m)
 
     def sample_at(self, x_m: float, y_m: float) -> str:
         """Id of the sample whose footprint contains (x, y), "" if none."""
-        for sid, g in self.samples.items():
-            if abs(x_m - g.centre_xy_m[0]) <= g.half_size_m and abs(y_m - g.centre_xy_m[1]) <= g.half_size_m:
-                return sid
-        return ""
+        return self.surface.sample_at(x_m, y_m)
 
     def surface_xy_m(self) -> tuple[float, float]:
         """Tip (x, y) in the frame of the sample under it (origin at the sample centre, axes
@@ -410,17 +402,15 @@ class MujocoTwin:
     def _compute_spot(self) -> LightSpot:
         tip, rot = self.tip_pose()
         axis = rot[:, 2]
-        back = 0.25
-        geom = np.array([-1], dtype=np.int32)
-        dist = mujoco.mj_ray(self.model, self._rest, tip - axis * back, axis, _RAY_GROUPS, 1, -1, geom)
         lc = self.cfg.light
-        if dist < 0 or dist - back > lc.max_range_m:
+        dist = self.surface.axis_hit(tip, axis)
+        if dist is None or dist > lc.max_range_m:
             return LightSpot(tip.copy(), np.array([0.0, 0.0, 1.0]), float("inf"), None)
-        centre = tip + axis * (dist - back)
+        centre = tip + axis * dist
         normal = self._surface_normal(centre[0], centre[1])
-        sid = self._geom_sample.get(int(geom[0]), "")
+        sid = self.sample_at(centre[0], centre[1])
         glow = self.cfg.samples[sid].glow_rgb if sid else (1.0, 0.97, 0.92)
-        height_mm = (dist - back) * 1000.0
+        height_mm = dist * 1000.0
         layout = decal_layout(height_mm, self.cfg.probe.tube_diameter_m / 2, glow, lc)
         return LightSpot(centre, normal, height_mm, layout)
 
@@ -433,17 +423,12 @@ class MujocoTwin:
     def _decal_lift(self, spot: LightSpot, radius_m: float) -> float:
         """How far the flat decal must float above the tangent plane so that the surface within
         ``radius_m`` does not poke through it (m)."""
-        sid = self.sample_at(spot.centre_m[0], spot.centre_m[1])
-        if not sid:
-            return 0.0
-        g = self.samples[sid]
         angles = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         rr = np.concatenate([np.full(16, radius_m), np.full(16, radius_m / 2)])
         aa = np.concatenate([angles, angles + np.pi / 16])
         px = spot.centre_m[0] + rr * np.cos(aa)
         py = spot.centre_m[1] + rr * np.sin(aa)
-        z = g.base_z_m + g.relief_m * bilinear(self._fields[sid], g.half_size_m, px - g.centre_xy_m[0],
-                                               py - g.centre_xy_m[1])
+        z = self.surface.heights(px, py)
         n = spot.normal
         plane = spot.centre_m[2] - (n[0] * (px - spot.centre_m[0]) + n[1] * (py - spot.centre_m[1])) / n[2]
         return float(max(0.0, np.max(z - plane)))
@@ -478,8 +463,10 @@ class MujocoTwin:
         mocap_quat = self.data.mocap_quat.copy()
         centre, quat, gpos, gsize, grgba = self._decal_arrays()
         mocap_pos[self._decal_mocap], mocap_quat[self._decal_mocap] = centre, quat
+        layout = self.light_spot().layout
+        lit = self._decal_geoms[layout.lit] if layout is not None else np.array([], dtype=int)
         return RenderSnapshot(self.time_ns(), qpos, mocap_pos, mocap_quat, self._decal_geoms.copy(),
-                              gpos, gsize, grgba, self._visual)
+                              gpos, gsize, grgba, lit, self._visual)
 
     def scene_labels(self, snapshot: RenderSnapshot | None = None) -> SceneLabels:
         """Light mask and tip box from one segmentation render of the scene camera."""
@@ -487,9 +474,7 @@ class MujocoTwin:
         frame = self.cameras["scene"].segment(snap)
         objid, objtype = frame.image[..., 0], frame.image[..., 1]
         is_geom = objtype == int(mujoco.mjtObj.mjOBJ_GEOM)
-        spot = self.light_spot()
-        lit_ids = self._decal_geoms[spot.layout.lit] if spot.layout is not None else np.array([], int)
-        mask = is_geom & np.isin(objid, lit_ids)
+        mask = is_geom & np.isin(objid, snap.lit_geom_ids)
         tip = is_geom & (objid == self._tip_end_geom)
         box = None
         if tip.any():

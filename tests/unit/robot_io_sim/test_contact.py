@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 
 from services.robot_io.sim import MujocoTwin
-from services.robot_io.sim.surfaces import bilinear
 
 from .conftest import above
 
@@ -65,14 +65,22 @@ def test_place_tip_below_the_surface_settles_in_contact(twin: MujocoTwin) -> Non
     assert twin.external_force_n() == pytest.approx(force, rel=0.01)
 
 
-def test_surface_is_uneven_and_matches_the_height_field(twin: MujocoTwin) -> None:
-    for sid, g in twin.samples.items():
-        xs = np.linspace(-0.03, 0.03, 7)
-        z_ray = np.array([[twin.surface_z_m(g.centre_xy_m[0] + x, g.centre_xy_m[1] + y) for x in xs] for y in xs])
-        xx, yy = np.meshgrid(xs, xs)
-        z_field = g.base_z_m + g.relief_m * bilinear(twin._fields[sid], g.half_size_m, xx, yy)  # noqa: SLF001
-        np.testing.assert_allclose(z_ray, z_field, atol=3e-5)
-        assert 0.002 < np.ptp(z_ray) <= g.relief_m + 1e-9  # bumps of a few mm
+def test_surface_is_uneven_and_matches_mujocos_collision_geometry(twin: MujocoTwin) -> None:
+    rest = mujoco.MjData(twin.model)  # tissue at rest
+    mujoco.mj_kinematics(twin.model, rest)
+    groups = np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)
+    rng = np.random.default_rng(4)
+    for g in twin.samples.values():
+        # generic points (MuJoCo's own ray cast misses the height field exactly on its grid lines)
+        pts = np.array(g.centre_xy_m) + rng.uniform(-0.033, 0.033, (40, 2))
+        z_ray = [1.0 - mujoco.mj_ray(twin.model, rest, np.array([x, y, 1.0]), np.array([0.0, 0.0, -1.0]),
+                                     groups, 1, -1, np.array([-1], dtype=np.int32)) for x, y in pts]
+        z_twin = [twin.surface_z_m(x, y) for x, y in pts]
+        np.testing.assert_allclose(z_twin, z_ray, atol=1e-9)
+        assert 0.002 < np.ptp(z_twin) <= g.relief_m + 1e-9  # bumps of a few mm
+        # on a grid line (the sample centre lies on one) the surface is continuous
+        x0, y0 = g.centre_xy_m
+        assert twin.surface_z_m(x0, y0 + 0.01) == pytest.approx(twin.surface_z_m(x0 + 1e-7, y0 + 0.01), abs=1e-7)
 
 
 def test_sample_lookup_and_local_coordinates(twin: MujocoTwin) -> None:

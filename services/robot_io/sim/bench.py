@@ -1,0 +1,107 @@
+"""Timing of the twin: per-frame render cost of each camera, physics cost per control step, and
+the real-time factor of a robot_io-like loop (200 Hz steps, both cameras at 30 Hz of robot time)
+with rendering on the simulation thread versus in the render workers.
+
+Run: ``python -m services.robot_io.sim.bench [--seconds 3] [--json out.json]``. Prints JSON.
+Wall-clock timing is what this measures; nothing here drives the simulation by wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from pathlib import Path
+
+import numpy as np
+
+from . import MujocoTwin, TwinConfig
+
+
+def _per_call_ms(fn: Callable[[], object], n: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n * 1e3
+
+
+def _pressing_pose(twin: MujocoTwin) -> None:
+    cx, cy = twin.samples["rump_steak"].centre_xy_m
+    twin.place_tip(np.array([cx, cy, twin.surface_z_m(cx, cy) - 0.002]))
+
+
+def _loop_rtf(twin: MujocoTwin, seconds: float, asynchronous: bool) -> dict[str, float]:
+    """Real-time factor of stepping ``seconds`` of robot time with 30 Hz frames of both cameras;
+    the tip slides at 5 mm/s (a scan)."""
+    _pressing_pose(twin)
+    frame_period_ns = int(1e9 / 30)
+    next_frame_ns = twin.time_ns()
+    pending: list[Future] = []
+    frames = 0
+    v = np.array([0.005, 0.0, 0.0, 0.0, 0.0, 0.0])
+    t0 = time.perf_counter()
+    end_ns = twin.time_ns() + int(seconds * 1e9)
+    while twin.time_ns() < end_ns:
+        if twin.time_ns() >= next_frame_ns:
+            next_frame_ns += frame_period_ns
+            if asynchronous:
+                for fut in pending:  # the previous frames must be done before new ones are queued
+                    fut.result()
+                frames += len(pending)
+                snap = twin.snapshot()
+                pending = [cam.submit(snap) for cam in twin.cameras.values()]
+            else:
+                for cam in twin.cameras.values():
+                    cam.grab()
+                    frames += 1
+        twin.command_joint_velocity(np.linalg.pinv(twin.tip_jacobian()) @ v)
+        twin.step()
+        twin.truth()
+    for fut in pending:
+        fut.result()
+    frames += len(pending)
+    wall = time.perf_counter() - t0
+    return {"robot_s": seconds, "wall_s": round(wall, 3), "real_time_factor": round(seconds / wall, 3),
+            "frames": frames}
+
+
+def run(seconds: float) -> dict[str, object]:
+    """All measurements, as a JSON-ready mapping."""
+    with MujocoTwin(TwinConfig()) as twin:
+        _pressing_pose(twin)
+        scene, wrist = twin.cameras["scene"], twin.cameras["wrist"]
+        result: dict[str, object] = {
+            "scene_rgb_640x480_ms": round(_per_call_ms(scene.grab, 20), 1),
+            "wrist_grey_160x120_ms": round(_per_call_ms(wrist.grab, 40), 1),
+            "scene_labels_ms": round(_per_call_ms(twin.scene_labels, 10), 1),
+            "snapshot_ms": round(_per_call_ms(twin.snapshot, 200), 3),
+            "truth_ms": round(_per_call_ms(twin.truth, 200), 3),
+            "step_5ms_in_contact_ms": round(_per_call_ms(twin.step, 400), 3),
+        }
+        result["loop_render_on_sim_thread"] = _loop_rtf(twin, seconds, asynchronous=False)
+        result["loop_render_in_workers"] = _loop_rtf(twin, seconds, asynchronous=True)
+    result["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
+                         "load_avg_1min": round(os.getloadavg()[0], 2)}
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry: print (and optionally write) the measurements as JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seconds", type=float, default=3.0, help="robot time of each loop run")
+    parser.add_argument("--json", default=None, help="also write the result to this file")
+    args = parser.parse_args(argv)
+    text = json.dumps(run(args.seconds), indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
