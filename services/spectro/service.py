@@ -223,8 +223,8 @@ class SpectroService:
         tr = self.decoder.decode(key, payload, SimTruth)
         if tr is None:
             return
-        numbers = [tr.contact_height_mm, tr.contact_force_n, *tr.surface_xy_m]
-        if tr.stamp_ns < 0 or not _finite(numbers):
+        # surface_xy_m may be NaN over nothing (no sample frame): the sim then ignores it
+        if tr.stamp_ns < 0 or not _finite([tr.contact_height_mm, tr.contact_force_n]):
             self._invalid(key, "sim truth with negative stamp or non-finite contact values")
             return
         self._observe(tr.stamp_ns)

@@ -341,8 +341,13 @@ class SimSpectrometer:
     # ----------------------------------------------------------------- truth and state
 
     def update_truth(self, truth: SimTruth) -> None:
-        """Take the contact state of ``truth`` and advance the pressure response to its stamp."""
+        """Take the contact state of ``truth`` and advance the pressure response to its stamp.
+
+        ``surface_xy_m`` (m) places the tip in the sample's spatial fields; missing or NaN
+        (over nothing) counts as the sample centre."""
         xy = truth.surface_xy_m[:2] if len(truth.surface_xy_m) >= 2 else [0.0, 0.0]
+        if not all(math.isfinite(v) for v in xy):  # over nothing: no sample frame
+            xy = [0.0, 0.0]
         state = ContactState(
             sample_id=truth.sample_id, height_mm=truth.contact_height_mm, force_n=truth.contact_force_n,
             xy_mm=(xy[0] * 1000.0, xy[1] * 1000.0), in_contact=truth.in_contact, stamp_ns=truth.stamp_ns,

@@ -145,9 +145,11 @@ def test_malformed_inputs_are_counted_and_do_not_stop_the_service(rig):
     rig.peer.publish(KEYS.servo_status, _truth(0))  # wrong schema on the key
     rig.peer.publish(KEYS.robot_state, _state(0, tip=(float("nan"), 0.0, 0.1)))
     rig.peer.publish(KEYS.sim_truth, replace(_truth(0), contact_height_mm=float("inf")))
+    rig.peer.publish(KEYS.sim_truth, replace(_truth(0, sample=""), surface_xy_m=[float("nan")] * 2))  # valid
     rig.svc.poll_once(0.0)
     assert rig.svc.decoder.total == 5
     assert rig.svc.counters.invalid_inputs == 2
+    assert rig.svc.spectrometer.state.sample_id == "" and rig.svc.spectrometer.state.xy_mm == (0.0, 0.0)
     rig.feed(0.0, 0.5)
     assert len(rig.received()) == 10
 
