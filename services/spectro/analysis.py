@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import logging
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -188,7 +188,7 @@ def compare(manual: list[Spectrum], auto: list[Spectrum], *, manual_stage: str |
     return [compare_sets(s, groups_m[s], groups_a[s]) for s in common]
 
 
-def compare_files(manual_files: list[str | Path], auto_files: list[str | Path],
+def compare_files(manual_files: Sequence[str | Path], auto_files: Sequence[str | Path],
                   **kwargs: Any) -> list[SampleComparison]:
     """:func:`compare` on recordings (truncated files are read up to their last complete message)."""
     manual = [s for f in manual_files for s in read_spectra(f)]

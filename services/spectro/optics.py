@@ -19,7 +19,6 @@ each is a field of :class:`TissueModel` so a caller can change it.
 
 from __future__ import annotations
 
-import dataclasses
 import zlib
 from dataclasses import dataclass, field
 
@@ -233,11 +232,6 @@ SAMPLE_IDS: tuple[str, ...] = tuple(k for k in SAMPLES if k)
 def tissue_model(sample_id: str) -> TissueModel:
     """The model of ``sample_id`` (unknown names fall back to the table, ``""``)."""
     return SAMPLES.get(sample_id, SAMPLES[""])
-
-
-def with_overrides(model: TissueModel, **changes: float) -> TissueModel:
-    """A copy of ``model`` with some scalar fields changed (e.g. ``sto2=0.7``)."""
-    return dataclasses.replace(model, **changes)
 
 
 # --------------------------------------------------------------------------- Farrell

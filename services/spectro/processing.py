@@ -95,5 +95,5 @@ class SpectralProcessor:
         """Full processing of raw counts (N, P) or (P,) with references ``dark``, ``white`` (P,)."""
         r = np.atleast_2d(np.asarray(raw, dtype=np.float64))
         mu = self.mu(r, dark, white)
-        saturated = (r[:, self.band] >= self.max_counts).any(axis=1)
+        saturated = np.asarray((r[:, self.band] >= self.max_counts).any(axis=1))
         return Processed(self.wavelength_nm, mu, intensity(mu), fingerprint(mu), saturated)

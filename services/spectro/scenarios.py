@@ -14,6 +14,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +75,7 @@ def calibrated_sim(seed: int = 0, *, noise: bool = True, integration_time_us: in
 
 
 def simulate_one(sample: str, height_mm: float, force_n: float = 0.0, *, xy_mm: tuple[float, float] = (0.0, 0.0),
-                 seed: int = 0, noise: bool = True, integration_time_us: int = 20000) -> dict[str, object]:
+                 seed: int = 0, noise: bool = True, integration_time_us: int = 20000) -> dict[str, Any]:
     """One processed spectrum as a JSON-friendly dict (``wavelength_nm``, ``mu_drs``, ``intensity``...)."""
     sample_id = "" if sample == "table" else sample
     cs = calibrated_sim(seed, noise=noise, integration_time_us=integration_time_us)

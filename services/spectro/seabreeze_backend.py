@@ -15,7 +15,7 @@ import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import ModuleType
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from .device import REFERENCE_KINDS, DeviceInfo, SpectrometerError, check_counts
 log = logging.getLogger(__name__)
 
 
-def import_spectrometers(backend: str) -> ModuleType:
+def import_spectrometers(backend: Literal["cseabreeze", "pyseabreeze"]) -> ModuleType:
     """``seabreeze.use(backend)`` then import ``seabreeze.spectrometers`` (lazy, on demand)."""
     try:
         import seabreeze

@@ -220,7 +220,7 @@ class Detector:
         self.cfg = cfg
         p = np.arange(cfg.pixels, dtype=np.float64)
         c = cfg.wavelength_coeffs_nm
-        self.wavelength_nm = sum(ci * p**i for i, ci in enumerate(c))
+        self.wavelength_nm: np.ndarray = np.polynomial.polynomial.polyval(p, np.asarray(c, dtype=np.float64))
         if np.any(np.diff(self.wavelength_nm) <= 0):
             raise ConfigError("sim.wavelength_coeffs_nm must give increasing wavelengths")
         self.dark_pixels = np.arange(cfg.electric_dark_first, cfg.electric_dark_last + 1)
