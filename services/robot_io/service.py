@@ -128,10 +128,9 @@ class CameraStream:
         return out
 
     def reset(self) -> None:
-        """Forget a frame in flight (after a teleport or reset its content is stale)."""
-        if self._pending is not None:
-            self._pending[1].cancel()
-            self._pending = None
+        """Forget a frame in flight (after a teleport or reset its content is stale). The render
+        is left to finish in its worker (not cancelled); its result is dropped."""
+        self._pending = None
 
 
 # ---------------------------------------------------------------- request arguments
