@@ -106,7 +106,7 @@ class LightConfig:
     press_shrink_per_mm: float = 0.05
     press_gain_per_mm: float = 0.08
     dimple_radius_per_mm: float = 1.2
-    dimple_darkness_per_mm: float = 0.04
+    dimple_darkness_per_mm: float = 0.03
     mask_relative_level: float = 0.3
     """A halo ring belongs to the labelled illuminated area if its level is >= this times the
     level at the spot edge."""

@@ -23,7 +23,7 @@ import numpy as np
 from .config import LightConfig
 from .mjcf import HALO_RINGS
 
-HALO_STEPS = (0.35, 0.8, 1.4, 2.2, 3.2)
+HALO_STEPS = (0.25, 0.55, 0.9, 1.3, 1.8, 2.4, 3.1, 4.0)
 """Outer radius of halo ring j (1 = innermost) beyond the spot edge, in halo widths."""
 assert len(HALO_STEPS) == HALO_RINGS
 
@@ -68,7 +68,7 @@ def decal_layout(height_mm: float, tip_radius_m: float, glow_rgb: tuple[float, f
     halo_radii = spot_mm + width_mm * steps  # ring 1 .. HALO_RINGS
     halo_levels = cfg.halo_gain * irradiance * np.exp(-inner)
     dimple_mm = r_tip_mm + width_mm + cfg.dimple_radius_per_mm * pressed
-    dimple_alpha = min(0.45, cfg.dimple_darkness_per_mm * pressed)
+    dimple_alpha = min(0.3, cfg.dimple_darkness_per_mm * pressed)
 
     radii = [dimple_mm if pressed > 0 else 0.01, *halo_radii[::-1], spot_mm]
     rgba = [np.array([0.0, 0.0, 0.0, dimple_alpha]),

@@ -36,7 +36,7 @@ LINK_RADII_M = (0.075, 0.072, 0.068, 0.066, 0.062, 0.058, 0.045)
 PLATFORM_HALF_M = 0.115
 """Half the edge of the square platform the samples lie on (m)."""
 GROUP_ARM, GROUP_SURFACE, GROUP_DECAL, GROUP_COLLIDER = 0, 1, 2, 3
-HALO_RINGS = 5
+HALO_RINGS = 8
 """Number of halo rings in the light decal (plus one core disc and one dimple disc)."""
 DECAL_GEOMS = ("light_dimple", *(f"light_halo{j}" for j in range(HALO_RINGS, 0, -1)), "light_core")
 """Decal geoms from the bottom (largest, drawn first) to the top (the core)."""

@@ -114,6 +114,21 @@ def triangulated(field: np.ndarray, half_size_m: float, x_m: np.ndarray, y_m: np
     return np.where(tx >= ty, lower, upper)
 
 
+def _triangulated_scalar(field: np.ndarray, half_size_m: float, x_m: float, y_m: float) -> float:
+    """:func:`triangulated` for one point, in plain floats (no array overhead)."""
+    n = field.shape[0]
+    step = 2 * half_size_m / (n - 1)
+    fx = min(max((x_m + half_size_m) / step, 0.0), n - 1 - 1e-9)
+    fy = min(max((y_m + half_size_m) / step, 0.0), n - 1 - 1e-9)
+    c0, r0 = int(fx), int(fy)
+    tx, ty = fx - c0, fy - r0
+    z00, z01 = float(field[r0, c0]), float(field[r0, c0 + 1])
+    z10, z11 = float(field[r0 + 1, c0]), float(field[r0 + 1, c0 + 1])
+    if tx >= ty:
+        return z00 + (z01 - z00) * tx + (z11 - z01) * ty
+    return z00 + (z10 - z00) * ty + (z11 - z10) * tx
+
+
 @dataclass(frozen=True)
 class SurfacePatch:
     """One sample's rest surface: a height field over a square footprint (world, m)."""
@@ -166,8 +181,15 @@ class SurfaceMap:
         return z
 
     def height(self, x_m: float, y_m: float) -> float:
-        """Rest surface height (m) at one point."""
-        return float(self.heights(np.array(x_m), np.array(y_m)))
+        """Rest surface height (m) at one point (a scalar fast path of :meth:`heights`)."""
+        x, y = float(x_m), float(y_m)
+        for patch in self.patches.values():
+            cx, cy = patch.centre_xy_m
+            if abs(x - cx) <= patch.half_size_m and abs(y - cy) <= patch.half_size_m:
+                return patch.base_z_m + patch.relief_m * _triangulated_scalar(
+                    patch.field, patch.half_size_m, x - cx, y - cy)
+        px, py, pz = self._platform
+        return pz if abs(x - px) <= self._platform_half and abs(y - py) <= self._platform_half else 0.0
 
     def axis_hit(self, origin_m: np.ndarray, direction: np.ndarray, back_m: float = 0.25,
                  iterations: int = 8) -> float | None:

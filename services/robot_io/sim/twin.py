@@ -217,7 +217,6 @@ class MujocoTwin:
             d.qpos[self._qpos_ids] = self._q_cmd
             d.qvel[self._dof_ids] = dq
             mujoco.mj_step(m, d)
-            self._check_warnings()
             q_next = self._q_cmd + dq * dt
             clipped = np.clip(q_next, self.limits.lower_rad, self.limits.upper_rad)
             dq = np.where(clipped != q_next, 0.0, dq)
@@ -234,8 +233,9 @@ class MujocoTwin:
         self._check_warnings()
 
     def _check_warnings(self) -> None:
-        counts = [w.number for w in self.data.warning]
-        if any(counts):
+        """Raise if MuJoCo counted any warning (the counters survive its automatic reset)."""
+        counts = self.data.warning.number
+        if counts.any():
             names = [mujoco.mjtWarning(i).name for i, c in enumerate(counts) if c]
             raise SimulationError(f"MuJoCo physics warning(s) {names} at t = {self.data.time:.4f} s")
 
@@ -280,16 +280,21 @@ class MujocoTwin:
         cx, cy = self.samples[sample_id].centre_xy_m
         self.place_tip(np.array([cx, cy, self.surface_z_m(cx, cy) + self.cfg.above_sample_height_m]))
 
-    def place_tip(self, pos_m: np.ndarray) -> None:
-        """Teleport the arm (IK) so the tip is at ``pos_m`` pointing straight down, at rest.
+    def place_tip(self, pos_m: np.ndarray, rot: np.ndarray | None = None) -> None:
+        """Teleport the arm (IK) so the tip is at ``pos_m`` pointing straight down (or with tip
+        rotation ``rot``, columns = tip axes in world), at rest.
 
         If the tip ends up below the rest surface, the sample is set to the matching
-        indentation and left to settle in contact (robot clock unchanged).
+        indentation and left to settle in contact (robot clock unchanged). Raises
+        :class:`SimulationError` if the pose is out of reach.
         """
         pos = np.asarray(pos_m, dtype=float)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValidationError(f"tip position must be 3 finite numbers, got {pos_m!r}")
-        q = self._ik.solve(pos, DOWN_ROT, self.q(), self.home_q)
+        target_rot = DOWN_ROT if rot is None else np.asarray(rot, dtype=float)
+        if target_rot.shape != (3, 3) or not np.allclose(target_rot @ target_rot.T, np.eye(3), atol=1e-6):
+            raise ValidationError("tip rotation must be a 3x3 rotation matrix")
+        q = self._ik.solve(pos, target_rot, self.q(), self.home_q)
         self._teleport(q)
 
     def _teleport(self, q: np.ndarray) -> None:
@@ -317,7 +322,7 @@ class MujocoTwin:
             d.qpos[self._qpos_ids] = self._q_cmd
             d.qvel[self._dof_ids] = 0.0
             mujoco.mj_step(self.model, d)
-            self._check_warnings()
+        self._check_warnings()
         for _, dadr in self._slide.values():
             d.qvel[dadr] = 0.0
         d.time = t0

@@ -115,6 +115,21 @@ def test_place_tip_reaches_the_target_pointing_down(twin: MujocoTwin) -> None:
     assert twin.truth().contact_height_mm == pytest.approx(12.0, abs=1e-3)
 
 
+def test_place_tip_with_a_tilted_probe(twin: MujocoTwin) -> None:
+    tilt = np.deg2rad(10.0)
+    about_x = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    rot = about_x @ DOWN_ROT
+    target = above(twin, "rump_steak", 8.0)
+    twin.place_tip(target, rot)
+    pos, got = twin.tip_pose()
+    np.testing.assert_allclose(pos, target, atol=1e-6)
+    np.testing.assert_allclose(got, rot, atol=1e-5)
+    spot = twin.light_spot()  # the light follows the tilted axis
+    np.testing.assert_allclose(spot.centre_m, pos + rot[:, 2] * spot.height_mm / 1e3, atol=1e-9)
+    assert spot.centre_m[2] == pytest.approx(twin.surface_z_m(*spot.centre_m[:2]), abs=1e-6)
+    assert abs(spot.centre_m[1] - pos[1]) > 0.001  # ... away from the point below the tip
+
+
 def test_set_sample_moves_above_its_centre(twin: MujocoTwin) -> None:
     for sid in twin.sample_ids:
         twin.set_sample(sid)
