@@ -5,7 +5,9 @@
   ``process_single_per_s``: the same one spectrum at a time (what the service does per sample);
 - ``acquire_hz``: spectra per wall second published by the service (sim backend, FakeBus,
   recording on) while a driver thread publishes robot state at 200 Hz and truth at 30 Hz paced
-  at real time, for the configured ``rate_hz``;
+  at real time (``acquire_rtf``: the robot-time/wall-time ratio the driver achieved), for the
+  configured ``rate_hz``; ``acquire_robot_hz`` is the same per robot second; ``acquire_missed``
+  counts acquisitions due on the robot clock that were not published (0 when the service keeps up);
 - ``acquire_capacity_hz``: spectra per wall second when robot time is stepped as fast as the
   service keeps up (rate 1 kHz of robot time, single thread): the cost of one acquisition
   (forward model + exposure + processing + flushed MCAP write + publish).
@@ -102,8 +104,11 @@ def bench_acquire_realtime(rate_hz: float, duration_s: float) -> dict[str, float
         worker.join(timeout=5.0)
         published = svc.counters.published - start_pub
         svc.close()
-    return {"acquire_hz": published / wall, "acquire_configured_hz": rate_hz,
-            "acquire_robot_s": i * 5e-3, "acquire_wall_s": wall}
+    robot_s = (i - 1) * 5e-3  # stamp of the last state published
+    due = int(robot_s * rate_hz + 1e-9) + 1  # acquisitions due on [0, robot_s] of robot time
+    return {"acquire_hz": published / wall, "acquire_robot_hz": published / (robot_s + 1.0 / rate_hz),
+            "acquire_configured_hz": rate_hz, "acquire_published": published, "acquire_missed": due - published,
+            "acquire_robot_s": robot_s, "acquire_wall_s": wall, "acquire_rtf": robot_s / wall}
 
 
 def bench_acquire_capacity(n_spectra: int = 300) -> dict[str, float]:
