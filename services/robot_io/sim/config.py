@@ -139,7 +139,8 @@ class WristCameraConfig:
 
     width_px: int = 160
     height_px: int = 120
-    fovy_deg: float = 19.0
+    fovy_deg: float = 17.0
+    """Vertical field of view: 67 mm wide at the tip, as the seed's wrist camera (Fig. 4)."""
     offset_m: float = 0.045
     """Lateral offset of the camera from the probe axis, along the flange x axis (m)."""
     aim_beyond_tip_m: float = 0.012
