@@ -21,25 +21,26 @@ flight (``fsync`` also covers power loss). The summary/footer is only written on
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import logging
-import os
-import struct
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
-from mcap.exceptions import EndOfFile, McapError
-from mcap.opcode import Opcode
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.records import Channel, Message, Schema
 
 from common.codec import from_fields
-from common.errors import DecodeError, DrsError
+from common.errors import DecodeError
+from common.mcap_log import (
+    McapLog,
+    McapLogError,
+    complete_prefix,
+    dumps_json,
+    json_schema_of,
+    read_metadata,
+    read_records,
+)
 from common.schemas import Spectrum
 
 from .calibration import Reference
@@ -51,52 +52,16 @@ TOPIC_REFERENCE = "/spectro/reference"
 TOPIC_RAW = "/spectro/raw"
 SCHEMA_REFERENCE = "drs.spectro.Reference"
 SCHEMA_RAW = "drs.spectro.Raw"
-_MAGIC = b"\x89MCAP0\r\n"
 _LIBRARY = "drs-scan spectro"
 
+RecordingError = McapLogError
+"""A recording could not be written or is not an MCAP file (the shared MCAP error)."""
 
-class RecordingError(DrsError):
-    """A recording could not be written or is not an MCAP file."""
+__all__ = ["RecordingError", "SessionRecorder", "Recording", "RawRecord", "complete_prefix", "read_recording",
+           "read_spectra", "json_schema_of"]
 
 
 # --------------------------------------------------------------------------- JSON schemas
-
-
-def _json_type(tp: Any) -> dict[str, Any]:
-    origin = typing.get_origin(tp)
-    if tp is bool:
-        return {"type": "boolean"}
-    if tp is int:
-        return {"type": "integer"}
-    if tp is float:
-        return {"type": "number"}
-    if tp is str:
-        return {"type": "string"}
-    if tp is np.ndarray:
-        return {"type": "array", "items": {"type": "number"}}
-    if origin is list:
-        (item,) = typing.get_args(tp)
-        return {"type": "array", "items": _json_type(item)}
-    if origin is dict:
-        return {"type": "object"}
-    raise RecordingError(f"no JSON schema type for {tp!r}")
-
-
-def json_schema_of(cls: type) -> dict[str, Any]:
-    """JSON Schema (draft 2020-12) of a message dataclass: its fields and their types."""
-    hints = typing.get_type_hints(cls)
-    fields = dataclasses.fields(cls)  # type: ignore[arg-type]
-    props = {f.name: _json_type(hints[f.name]) for f in fields}
-    required = [f.name for f in fields
-                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": getattr(cls, "SCHEMA", cls.__name__),
-        "description": (cls.__doc__ or "").strip().split("\n\n")[0],
-        "type": "object",
-        "properties": props,
-        "required": required,
-    }
 
 
 _REFERENCE_SCHEMA = {
@@ -176,66 +141,35 @@ def reference_from_json(body: dict[str, Any]) -> Reference:
     )
 
 
-def _dumps(body: dict[str, Any]) -> bytes:
-    try:
-        return json.dumps(body, separators=(",", ":"), allow_nan=False).encode("utf-8")
-    except ValueError as exc:
-        raise RecordingError(f"message cannot be written as JSON: {exc}") from exc
-
-
 # --------------------------------------------------------------------------- writer
 
 
 class SessionRecorder:
-    """Writes one session file. Every ``write_*`` call has reached the OS when it returns.
-
-    ``metadata`` (str → str) goes into an MCAP metadata record named ``session``.
-    """
+    """Writes one session file (a :class:`common.mcap_log.McapLog`): every ``write_*`` call has
+    reached the OS when it returns. ``metadata`` (str → str) goes into a metadata record
+    named ``session``."""
 
     def __init__(self, path: str | Path, *, fsync: bool = False, metadata: dict[str, str] | None = None) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fsync = fsync
-        try:
-            self._file: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - closed in close()
-        except OSError as exc:
-            raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
-        self._writer = Writer(self._file, use_chunking=False, compression=CompressionType.NONE)
-        self._writer.start(profile="", library=_LIBRARY)
-        self._channels = {
-            TOPIC_SPECTRUM: self._channel(TOPIC_SPECTRUM, Spectrum.SCHEMA, json_schema_of(Spectrum)),
-            TOPIC_REFERENCE: self._channel(TOPIC_REFERENCE, SCHEMA_REFERENCE, _REFERENCE_SCHEMA),
-            TOPIC_RAW: self._channel(TOPIC_RAW, SCHEMA_RAW, _RAW_SCHEMA),
-        }
-        self._seq: dict[str, int] = dict.fromkeys(self._channels, 0)
-        if metadata:
-            self._writer.add_metadata("session", {str(k): str(v) for k, v in metadata.items()})
-        self._sync()
-        self.closed = False
-        self.written = 0
+        self._log = McapLog(path, profile="", library=_LIBRARY, fsync=fsync, metadata=metadata, exclusive=True)
+        self.path = self._log.path
+        self._schemas = {TOPIC_SPECTRUM: (Spectrum.SCHEMA, json_schema_of(Spectrum)),
+                         TOPIC_REFERENCE: (SCHEMA_REFERENCE, _REFERENCE_SCHEMA),
+                         TOPIC_RAW: (SCHEMA_RAW, _RAW_SCHEMA)}
+        for topic, (name, schema) in self._schemas.items():
+            self._log.channel(topic, name, schema)
 
-    def _channel(self, topic: str, name: str, schema: dict[str, Any]) -> int:
-        sid = self._writer.register_schema(name=name, encoding="jsonschema",
-                                           data=json.dumps(schema).encode("utf-8"))
-        return self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+    @property
+    def closed(self) -> bool:
+        return self._log.closed
 
-    def _sync(self) -> None:
-        self._writer.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
+    @property
+    def written(self) -> int:
+        """Messages written so far."""
+        return self._log.count
 
     def _write(self, topic: str, stamp_ns: int, body: dict[str, Any]) -> None:
-        if self.closed:
-            raise RecordingError(f"recording {self.path} is closed")
-        data = _dumps(body)
-        try:
-            self._writer.add_message(channel_id=self._channels[topic], log_time=max(int(stamp_ns), 0),
-                                     data=data, publish_time=max(int(stamp_ns), 0), sequence=self._seq[topic])
-            self._sync()
-        except OSError as exc:
-            raise RecordingError(f"cannot write to {self.path}: {exc}") from exc
-        self._seq[topic] += 1
-        self.written += 1
+        name, schema = self._schemas[topic]
+        self._log.write(topic, name, schema, dumps_json(body, strict=True), log_time_ns=int(stamp_ns))
 
     def write_spectrum(self, spec: Spectrum) -> None:
         """Write and flush one spectrum (before it is published)."""
@@ -253,16 +187,7 @@ class SessionRecorder:
 
     def close(self) -> None:
         """Write the summary and footer (a clean end), and close the file."""
-        if self.closed:
-            return
-        self.closed = True
-        try:
-            self._writer.finish()
-            self._file.flush()
-            if self._fsync:
-                os.fsync(self._file.fileno())
-        finally:
-            self._file.close()
+        self._log.close()
 
 
 # --------------------------------------------------------------------------- reader
@@ -295,48 +220,11 @@ class Recording:
     skipped: int = 0
 
 
-def complete_prefix(data: bytes) -> tuple[int, bool]:
-    """Length of the prefix of ``data`` made of whole MCAP records, and whether the file ends
-    properly (footer and closing magic). Raises RecordingError if it is not MCAP at all."""
-    if not data.startswith(_MAGIC):
-        raise RecordingError("not an MCAP file (bad magic)")
-    pos = len(_MAGIC)
-    while pos + 9 <= len(data):
-        opcode = data[pos]
-        (length,) = struct.unpack_from("<Q", data, pos + 1)
-        end = pos + 9 + length
-        if end > len(data):
-            break
-        pos = end
-        if opcode == Opcode.FOOTER:
-            return (pos + len(_MAGIC), True) if data[pos:pos + len(_MAGIC)] == _MAGIC else (pos, False)
-    return pos, False
-
-
-def _iter_records(data: bytes) -> tuple[list[Any], bool]:
-    end, complete = complete_prefix(data)
-    reader = StreamReader(io.BytesIO(data[:end]), skip_magic=False)
-    records: list[Any] = []
-    try:
-        for rec in reader.records:
-            records.append(rec)
-    except EndOfFile:
-        if complete:
-            raise
-    except (McapError, struct.error) as exc:
-        raise RecordingError(f"corrupt MCAP record: {exc}") from exc
-    return records, complete
-
-
 def read_recording(path: str | Path) -> Recording:
     """Read a session file, recovering every complete message of a truncated one."""
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise RecordingError(f"cannot read {p}: {exc}") from exc
-    records, complete = _iter_records(data)
-    out = Recording(path=p, complete=complete)
+    records, complete = read_records(p)
+    out = Recording(path=p, complete=complete, metadata=read_metadata(records))
     schemas: dict[int, str] = {}
     channels: dict[int, str] = {}
     for rec in records:
@@ -344,8 +232,6 @@ def read_recording(path: str | Path) -> Recording:
             schemas[rec.id] = rec.name
         elif isinstance(rec, Channel):
             channels[rec.id] = schemas.get(rec.schema_id, "")
-        elif isinstance(rec, Metadata):
-            out.metadata[rec.name] = dict(rec.metadata)
         elif isinstance(rec, Message):
             _decode_message(out, channels.get(rec.channel_id, ""), rec.data)
     return out
