@@ -15,8 +15,9 @@ several systems can share one Zenoh network.
 | spectro/spectrum | spectro → all | Spectrum |
 | sim/truth | robot_io sim → spectro sim, eval | SimTruth |
 | alive/<service> | every service | liveliness token |
-| robot/cmd/{reset,sample,place,seed,handheld,status} | queryables of robot_io | Request → Reply |
-| spectro/cmd/{calibrate,status} | queryables of spectro | Request → Reply |
+| robot/cmd/{reset,sample,place,seed,handheld,clear,status} | queryables of robot_io | Request → Reply |
+| spectro/cmd/{calibrate,integration,status} | queryables of spectro | Request → Reply |
+| servo/cmd/status | queryable of servo | Request → Reply |
 """
 
 from __future__ import annotations
@@ -86,11 +87,11 @@ class Keys:
         return self._k(f"alive/{service}")
 
     def robot_cmd(self, command: str) -> str:
-        """Queryable key of a robot_io command (reset, sample, place, seed, handheld, status)."""
+        """Queryable key of a robot_io command (reset, sample, place, seed, handheld, clear, status)."""
         return self._k(f"robot/cmd/{command}")
 
     def spectro_cmd(self, command: str) -> str:
-        """Queryable key of a spectro command (calibrate, status)."""
+        """Queryable key of a spectro command (calibrate, integration, status)."""
         return self._k(f"spectro/cmd/{command}")
 
     def servo_cmd(self, command: str) -> str:
