@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .config import TwinConfig
 from .surfaces import HFIELD_N, TEXTURE_N, height_field, texture_rgb
@@ -64,7 +65,7 @@ def sample_geometry(cfg: TwinConfig) -> dict[str, SampleGeometry]:
     }
 
 
-def _v(values: object) -> str:
+def _v(values: ArrayLike) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.ravel(values))
 
 
@@ -254,7 +255,7 @@ def _world(cfg: TwinConfig) -> str:
     <light name="key" pos="{_v(key)}" dir="{_v(key_dir)}" directional="false" castshadow="false"
            diffuse="{_v([lc.key_diffuse] * 3)}" ambient="{_v([lc.key_ambient] * 3)}"
            specular="{_v([lc.key_specular] * 3)}" attenuation="1 0 0" cutoff="60" exponent="1"/>
-    <geom name="table" type="plane" size="1.5 1.5 0.01" material="table" group="{GROUP_SURFACE}"/>{arm_open}{arm_close}
+    <geom name="table" type="plane" size="1.5 1.5 0.1" material="table" group="{GROUP_SURFACE}"/>{arm_open}{arm_close}
 {_platform_and_samples(cfg)}{_decal()}
     <camera name="scene" pos="{_v(sc.pos_m)}" xyaxes="{cam_xy}" fovy="{sc.fovy_deg}"/>
   </worldbody>"""

@@ -140,12 +140,12 @@ class SurfacePatch:
     relief_m: float
     field: np.ndarray
 
-    def contains(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    def contains(self, x_m: np.ndarray | float, y_m: np.ndarray | float) -> np.ndarray:
         """bool: (x, y) lies on this patch."""
         return ((np.abs(np.asarray(x_m) - self.centre_xy_m[0]) <= self.half_size_m)
                 & (np.abs(np.asarray(y_m) - self.centre_xy_m[1]) <= self.half_size_m))
 
-    def height(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+    def height(self, x_m: np.ndarray | float, y_m: np.ndarray | float) -> np.ndarray:
         """Rest surface height (m) at world (x, y) (clamped at the patch edges)."""
         local_x = np.asarray(x_m) - self.centre_xy_m[0]
         local_y = np.asarray(y_m) - self.centre_xy_m[1]
@@ -164,7 +164,7 @@ class SurfaceMap:
     def sample_at(self, x_m: float, y_m: float) -> str:
         """Id of the sample whose footprint contains (x, y), "" if none."""
         for sid, patch in self.patches.items():
-            if patch.contains(x_m, y_m):
+            if bool(patch.contains(x_m, y_m)):
                 return sid
         return ""
 

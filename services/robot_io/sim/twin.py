@@ -484,8 +484,8 @@ class MujocoTwin:
         box = None
         if tip.any():
             vs, us = np.nonzero(tip)
-            box = (us.min() - 0.5, vs.min() - 0.5, us.max() + 0.5, vs.max() + 0.5)
-        return SceneLabels(frame.stamp_ns, mask, None if box is None else tuple(float(b) for b in box))
+            box = (float(us.min()) - 0.5, float(vs.min()) - 0.5, float(us.max()) + 0.5, float(vs.max()) + 0.5)
+        return SceneLabels(frame.stamp_ns, mask, box)
 
     def scene_light_mask(self) -> np.ndarray:
         """bool (H, W): the illuminated area seen by the scene camera now."""
