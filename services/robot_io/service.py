@@ -467,8 +467,16 @@ class RobotIoService:
                        light_px=list(map(float, t.light_px)), tip_pos_m=list(map(float, t.tip_pos_m)),
                        light_pos_m=list(map(float, t.light_pos_m)), contact_height_mm=float(t.contact_height_mm),
                        contact_force_n=float(t.contact_force_n), in_contact=bool(t.in_contact),
-                       sample_id=str(t.sample_id), surface_xy_m=[float(t.tip_pos_m[0]), float(t.tip_pos_m[1])])
+                       sample_id=str(t.sample_id), surface_xy_m=self._surface_xy())
         self.bus.publish(self.keys.sim_truth, msg, QoS.DATA)
+
+    def _surface_xy(self) -> list[float]:
+        """Tip (x, y) in the frame of the sample under it (twin), else world (x, y)."""
+        fn = getattr(self.twin, "surface_xy_m", None)
+        if fn is not None:
+            return [float(v) for v in fn()]
+        pos = self.arm.tip_pose()[0]
+        return [float(pos[0]), float(pos[1])]
 
     # ------------------------------------------------------------ the loop
 
