@@ -22,12 +22,14 @@ import numpy as np
 from . import MujocoTwin, TwinConfig
 
 
-def _per_call_ms(fn: Callable[[], object], n: int) -> float:
+def _per_call_ms(fn: Callable[[], object], n: int) -> dict[str, float]:
+    """Wall time and process CPU time (all threads: less sensitive to other jobs) per call, ms."""
     fn()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(n):
         fn()
-    return (time.perf_counter() - t0) / n * 1e3
+    return {"wall_ms": round((time.perf_counter() - t0) / n * 1e3, 3),
+            "cpu_ms": round((time.process_time() - c0) / n * 1e3, 3)}
 
 
 def _pressing_pose(twin: MujocoTwin) -> None:
@@ -44,7 +46,7 @@ def _loop_rtf(twin: MujocoTwin, seconds: float, asynchronous: bool) -> dict[str,
     pending: list[Future] = []
     frames = 0
     v = np.array([0.005, 0.0, 0.0, 0.0, 0.0, 0.0])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     end_ns = twin.time_ns() + int(seconds * 1e9)
     while twin.time_ns() < end_ns:
         if twin.time_ns() >= next_frame_ns:
@@ -65,9 +67,9 @@ def _loop_rtf(twin: MujocoTwin, seconds: float, asynchronous: bool) -> dict[str,
     for fut in pending:
         fut.result()
     frames += len(pending)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"robot_s": seconds, "wall_s": round(wall, 3), "real_time_factor": round(seconds / wall, 3),
-            "frames": frames}
+            "cpu_s": round(cpu, 3), "frames": frames}
 
 
 def run(seconds: float) -> dict[str, object]:
@@ -76,12 +78,12 @@ def run(seconds: float) -> dict[str, object]:
         _pressing_pose(twin)
         scene, wrist = twin.cameras["scene"], twin.cameras["wrist"]
         result: dict[str, object] = {
-            "scene_rgb_640x480_ms": round(_per_call_ms(scene.grab, 20), 1),
-            "wrist_grey_160x120_ms": round(_per_call_ms(wrist.grab, 40), 1),
-            "scene_labels_ms": round(_per_call_ms(twin.scene_labels, 10), 1),
-            "snapshot_ms": round(_per_call_ms(twin.snapshot, 200), 3),
-            "truth_ms": round(_per_call_ms(twin.truth, 200), 3),
-            "step_5ms_in_contact_ms": round(_per_call_ms(twin.step, 400), 3),
+            "scene_rgb_640x480": _per_call_ms(scene.grab, 20),
+            "wrist_grey_160x120": _per_call_ms(wrist.grab, 40),
+            "scene_labels": _per_call_ms(twin.scene_labels, 10),
+            "snapshot": _per_call_ms(twin.snapshot, 200),
+            "truth": _per_call_ms(twin.truth, 200),
+            "step_5ms_in_contact": _per_call_ms(twin.step, 400),
         }
         result["loop_render_on_sim_thread"] = _loop_rtf(twin, seconds, asynchronous=False)
         result["loop_render_in_workers"] = _loop_rtf(twin, seconds, asynchronous=True)
