@@ -8,7 +8,8 @@
   servos hold position);
 - tissue samples are blocks on vertical springs: a probe pushing with force F indents them by
   F/k; only the tip collides;
-- the light spot is a decal placed where the probe axis meets the rest surface (ray cast);
+- the light spot is a decal placed where the probe axis meets the rest surface (found on the
+  height fields' own triangles, :class:`~services.robot_io.sim.surfaces.SurfaceMap`);
 - frames are rendered in worker threads from snapshots (:mod:`services.robot_io.sim.render`),
   with the tissue drawn at rest: pressed in, the tube sinks into the surface and the decal shows
   the pressure (narrower, brighter halo, dimple ring).
@@ -30,7 +31,7 @@ import mujoco
 import numpy as np
 
 from common.config import from_dict
-from common.errors import SimulationError, ValidationError
+from common.errors import ConfigError, SimulationError, ValidationError
 
 from ..arm import JointLimits, TruthSnapshot
 from . import mjcf
@@ -45,6 +46,8 @@ log = logging.getLogger(__name__)
 DOWN_ROT = np.diag([-1.0, 1.0, -1.0])
 """Tip rotation pointing straight down (columns: tip x = world -x, y = world y, z = world -z),
 the flange orientation of the home pose."""
+_SETTLE_WITHIN_M = 0.001
+"""A teleported tip this close above a sample (or below it) is settled in contact."""
 _DECAL_LAYER_GAP_M = 6e-5
 _DECAL_HALF_THICKNESS_M = 4e-5
 
@@ -128,7 +131,7 @@ class MujocoTwin:
     def _check_config(self) -> None:
         ratio = self.cfg.control_period_s / self.cfg.physics_dt_s
         if self.cfg.physics_dt_s > 0.002 or abs(ratio - round(ratio)) > 1e-9 or ratio < 1:
-            raise SimulationError("physics_dt_s must be <= 2 ms and divide control_period_s")
+            raise ConfigError("twin: physics_dt_s must be <= 2 ms and divide control_period_s")
 
     def _ids(self) -> None:
         m = self.model
@@ -219,7 +222,10 @@ class MujocoTwin:
             mujoco.mj_step(m, d)
             q_next = self._q_cmd + dq * dt
             clipped = np.clip(q_next, self.limits.lower_rad, self.limits.upper_rad)
-            dq = np.where(clipped != q_next, 0.0, dq)
+            at_limit = clipped != q_next
+            if at_limit.any():
+                log.debug("joint(s) %s stopped at their limits", (np.nonzero(at_limit)[0] + 1).tolist())
+                dq = np.where(at_limit, 0.0, dq)
             self._q_cmd = clipped
         self._dq = dq
         self._hold_arm()
@@ -295,6 +301,7 @@ class MujocoTwin:
         if target_rot.shape != (3, 3) or not np.allclose(target_rot @ target_rot.T, np.eye(3), atol=1e-6):
             raise ValidationError("tip rotation must be a 3x3 rotation matrix")
         q = self._ik.solve(pos, target_rot, self.q(), self.home_q)
+        log.debug("teleport: tip to %s", np.round(pos, 4).tolist())
         self._teleport(q)
 
     def _teleport(self, q: np.ndarray) -> None:
@@ -307,10 +314,9 @@ class MujocoTwin:
         mujoco.mj_kinematics(self.model, d)
         tip = d.site_xpos[self._tip_site]
         sid = self.sample_at(tip[0], tip[1])
-        if sid:
-            depth = self.surface_z_m(tip[0], tip[1]) - tip[2]
-            if depth > 0:
-                d.qpos[self._slide[sid][0]] = -depth
+        depth = self.surface_z_m(tip[0], tip[1]) - tip[2] if sid else -np.inf
+        if depth > -_SETTLE_WITHIN_M:  # touching or nearly: let the contact settle
+            d.qpos[self._slide[sid][0]] = -max(depth, 0.0)
             self._settle()
         self._hold_arm()
         self._spot_cache = None

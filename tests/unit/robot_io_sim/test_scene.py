@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from common.errors import SimulationError, ValidationError
+from common.errors import ConfigError, SimulationError, ValidationError
 from services.robot_io.sim import MujocoTwin, TwinConfig, make_twin, mjcf
 from services.robot_io.sim.twin import _compile
 
@@ -86,7 +86,7 @@ def test_different_seeds_give_different_surfaces() -> None:
 
 
 def test_config_is_checked() -> None:
-    with pytest.raises(SimulationError):
+    with pytest.raises(ConfigError):
         MujocoTwin(TwinConfig(physics_dt_s=0.003, control_period_s=0.006))
 
 
