@@ -1,6 +1,7 @@
-"""Timing of the twin: per-frame render cost of each camera, physics cost per control step, and
-the real-time factor of a robot_io-like loop (200 Hz steps, both cameras at 30 Hz of robot time)
-with rendering on the simulation thread versus in the render workers.
+"""Timing of the twin: per-frame render cost of each camera, physics cost per control step, how
+distinct wrist frames 1 mm apart in height are, and the real-time factor of a robot_io-like
+loop (200 Hz steps, both cameras at 30 Hz of robot time) with rendering on the simulation
+thread versus in the render workers.
 
 Run: ``python -m services.robot_io.sim.bench [--seconds 3] [--json out.json]``. Prints JSON.
 Wall-clock timing is what this measures; nothing here drives the simulation by wall time.
@@ -72,6 +73,21 @@ def _loop_rtf(twin: MujocoTwin, seconds: float, asynchronous: bool) -> dict[str,
             "cpu_s": round(cpu, 3), "frames": frames}
 
 
+def wrist_separation(twin: MujocoTwin, step_mm: float = 1.0) -> dict[str, float]:
+    """Per sample: the smallest mean absolute difference (grey levels) between wrist frames
+    ``step_mm`` apart in height, over -10 ... +40 mm above the contact plane at the centre."""
+    heights = np.arange(-10.0, 40.0 + 1e-9, step_mm)
+    out = {}
+    for sid in twin.sample_ids:
+        cx, cy = twin.samples[sid].centre_xy_m
+        frames = []
+        for h in heights:
+            twin.place_tip(np.array([cx, cy, twin.surface_z_m(cx, cy) + h / 1000.0]))
+            frames.append(twin.cameras["wrist"].grab().astype(float))
+        out[sid] = round(min(float(np.abs(a - b).mean()) for a, b in zip(frames, frames[1:], strict=False)), 3)
+    return out
+
+
 def run(seconds: float) -> dict[str, object]:
     """All measurements, as a JSON-ready mapping."""
     with MujocoTwin(TwinConfig()) as twin:
@@ -85,8 +101,13 @@ def run(seconds: float) -> dict[str, object]:
             "truth": _per_call_ms(twin.truth, 200),
             "step_5ms_in_contact": _per_call_ms(twin.step, 400),
         }
-        result["loop_render_on_sim_thread"] = _loop_rtf(twin, seconds, asynchronous=False)
-        result["loop_render_in_workers"] = _loop_rtf(twin, seconds, asynchronous=True)
+        result["wrist_min_difference_1mm_grey_levels"] = wrist_separation(twin)
+        # alternate the two modes, so a change in the machine's load hits both alike
+        runs: dict[str, list[dict[str, float]]] = {"loop_render_on_sim_thread": [], "loop_render_in_workers": []}
+        for _ in range(2):
+            runs["loop_render_on_sim_thread"].append(_loop_rtf(twin, seconds, asynchronous=False))
+            runs["loop_render_in_workers"].append(_loop_rtf(twin, seconds, asynchronous=True))
+        result.update(runs)
     result["machine"] = {"cpus": os.cpu_count(), "python": platform.python_version(),
                          "load_avg_1min": round(os.getloadavg()[0], 2)}
     return result
