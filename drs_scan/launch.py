@@ -26,7 +26,8 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
-SERVICES = ("robot_io", "perception", "servo", "spectro", "recorder")
+SERVICES = ("robot_io", "perception", "servo", "spectro", "recorder", "oracle")
+"""Programs of deploy/supervisord.conf (``oracle`` is an evaluation tool, started only on request)."""
 
 
 class LaunchError(DrsError):

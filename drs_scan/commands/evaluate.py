@@ -1,0 +1,36 @@
+"""``drs eval``: the seed paper's evaluation campaign on the digital twin."""
+
+from __future__ import annotations
+
+import argparse
+
+from common.config import apply_overrides, from_dict
+
+from ..evaluation import EvalConfig, run_campaign, write_outputs
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="run the evaluation campaign and print the seed's tables beside ours")
+    p.add_argument("--samples", nargs="+", default=None, help="samples (default: all four)")
+    p.add_argument("--trials", type=int, default=None, help="trials per sample (default: the seed's 12/10/15/25)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--manual-passes", type=int, default=None, help="hand-held passes per sample (default 5)")
+    p.add_argument("--ablation-trials", type=int, default=None, help="height compensation off (default 10)")
+    p.add_argument("--jacobian-trials", type=int, default=None, help="per other estimator (default 10)")
+    p.add_argument("--perception", choices=["real", "oracle"], default=None)
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.add_argument("--report", default=None, metavar="DIR")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override an EvalConfig field")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    data: dict = {}
+    for name in ("samples", "trials", "seed", "manual_passes", "ablation_trials", "jacobian_trials", "perception"):
+        value = getattr(args, name)
+        if value is not None:
+            data[name] = value
+    cfg = from_dict(EvalConfig, apply_overrides(data, args.set))
+    result = run_campaign(cfg)
+    print(write_outputs(result, args.json, args.report))
+    return 0

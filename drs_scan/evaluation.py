@@ -1,0 +1,260 @@
+"""``drs eval``: the campaign that reproduces the seed paper's evaluation on the digital twin.
+
+For each sample it runs closed-loop trials (approach + scan) from randomised start poses on
+randomised lines (default counts as the seed: 12, 10, 15, 25), five hand-held passes for the
+manual baseline, and compares the spectra (manual vs automatic); then the height-compensation-
+off ablation and the Jacobian comparison (analytic and KMeans-LLS on the same start poses as
+GMM-LLS). Everything is scored with simulation truth (:mod:`drs_scan.trials`). The result is the
+JSON of the issue (``samples.<sample>.{...}``) and Markdown tables with the seed's values beside.
+
+Each configuration (default, ablation, each estimator) runs on a freshly launched system
+(supervisord, services as processes); the spectra come from the bus during the campaign.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.bus import Inbox, ZenohBus
+from common.config import load_config
+from common.keys import Keys
+from common.schemas import Spectrum
+from services.servo.config import ServoConfig
+from services.spectro.analysis import AnalysisError, compare
+
+from . import launch
+from .client import ClientError, SystemClient
+from .trials import TrialConfig, TrialRecord, plan_trials, run_trials, summary
+
+log = logging.getLogger(__name__)
+
+SAMPLES = ("liver_phantom", "stomach_phantom", "rump_steak", "lamb_liver")
+SEED_TRIALS = {"liver_phantom": 12, "stomach_phantom": 10, "rump_steak": 15, "lamb_liver": 25}
+# The seed's results (Deng et al. 2025; REFERENCE.md): Table I (tracking, speed) and Table II (spectra).
+SEED_TABLE_I = {  # tip mean, light mean, tip p90, light p90 (px), speed mean, std (mm/s)
+    "liver_phantom": (4.97, 3.21, 9.75, 6.65, 6.04, 0.84),
+    "stomach_phantom": (2.62, 3.60, 4.68, 7.12, 5.00, 0.69),
+    "rump_steak": (2.96, 3.31, 5.96, 6.25, 4.66, 0.69),
+    "lamb_liver": (3.56, 3.74, 6.88, 6.42, 4.41, 0.75),
+}
+SEED_TABLE_II = {  # RMSE ×1e-3, angle, σ_M ×1e-2, σ_A ×1e-2
+    "liver_phantom": (0.542, 0.229, 2.36, 2.29),
+    "stomach_phantom": (1.288, 0.073, 0.98, 1.07),
+    "rump_steak": (2.108, 0.119, 3.32, 3.35),
+    "lamb_liver": (4.406, 0.222, 3.51, 3.32),
+}
+SEED_APPROACH = {"approach_time_s_median": 3.73, "approach_time_s_p90": 5.13, "approach_end_px": 1.29,
+                 "success_rate": 0.85, "height_compensation_off_failures": "10/10"}
+
+
+@dataclass
+class EvalConfig:
+    """The campaign (``drs eval --help``). ``trials`` = 0 uses the seed's count per sample."""
+
+    samples: list[str] = field(default_factory=lambda: list(SAMPLES))
+    trials: int = 0
+    seed: int = 0
+    manual_passes: int = 5
+    ablation_trials: int = 10
+    jacobian_trials: int = 10
+    jacobian_methods: list[str] = field(default_factory=lambda: ["analytic", "kmeans-lls"])
+    perception: str = "real"  # "real" (trained networks) or "oracle" (truth + noise, for servo work)
+    real_time_factor: float = 0.0
+    run_dir: str = "runs/eval"
+    trial: TrialConfig = field(default_factory=TrialConfig)
+
+    def trials_for(self, sample: str) -> int:
+        return self.trials or SEED_TRIALS.get(sample, 10)
+
+
+def _servo_tuning() -> ServoConfig:
+    return load_config(ServoConfig, launch.DEPLOY / "servo.yaml")
+
+
+def h_star_of(servo: ServoConfig, sample: str) -> float:
+    """Settle height servo uses on ``sample`` (mm)."""
+    table = servo.mixer.samples
+    return float((table.get(sample) or servo.mixer.default).h_star_mm)
+
+
+class System:
+    """One launched system for the campaign (context manager: shut down on exit)."""
+
+    def __init__(self, cfg: EvalConfig, name: str, servo_args: str = "") -> None:
+        perception = "perception" if cfg.perception == "real" else "oracle"
+        lcfg = launch.load_launch_config()
+        lcfg.run_dir = str(Path(cfg.run_dir) / name)
+        lcfg.services = ["robot_io", perception, "servo", "spectro", "recorder"]
+        robot_args = f"--set real_time_factor={cfg.real_time_factor}"
+        if cfg.perception != "real":
+            robot_args += " --set scene.enabled=false --set wrist.enabled=false"
+        lcfg.extra_args = {"robot_io": robot_args, "servo": servo_args}
+        self.lcfg = lcfg
+        self.name = name
+
+    def __enter__(self) -> System:
+        self.sup = launch.up(self.lcfg)
+        self.bus = ZenohBus(launch.client_bus_config(self.lcfg))
+        self.client = SystemClient(self.bus, Keys())
+        self.spectra: Inbox = self.bus.subscribe(Keys().spectrum, capacity=200_000)
+        self.client.spectro("calibrate", kind="dark")
+        self.client.spectro("calibrate", kind="white")
+        return self
+
+    def take_spectra(self) -> list[Spectrum]:
+        """Every spectrum received since the last call."""
+        out = []
+        for rx in self.spectra.drain():
+            sp = self.client.decoder.decode(rx.key, rx.payload, Spectrum)
+            if sp is not None:
+                out.append(sp)
+        return out
+
+    def __exit__(self, *exc: object) -> None:
+        self.bus.close()
+        self.sup.shutdown()
+
+
+def manual_passes(client: SystemClient, sample: str, cfg: EvalConfig) -> None:
+    """The hand-held baseline: ``manual_passes`` operator passes along lines on the sample."""
+    centre = client.robot("sample", id=sample)["tip_pos_m"][:2]
+    tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": cfg.manual_passes, "seed": cfg.seed + 1000})
+    for plan in plan_trials(sample, centre, tcfg):
+        client.robot("place", x_m=plan.start_xy_m[0], y_m=plan.start_xy_m[1], height_mm=10.0)
+        run = client.robot("handheld", start=list(plan.start_xy_m), end=list(plan.end_xy_m),
+                           seed=cfg.seed + plan.index)
+        deadline = time.monotonic() + 60 + 20 * float(run["duration_s"]) / max(cfg.real_time_factor or 0.2, 0.05)
+        while client.robot("status")["handheld"].get("active"):
+            if time.monotonic() > deadline:
+                raise ClientError(f"hand-held pass on {sample} did not finish")
+            time.sleep(0.5)
+        log.info("manual pass %d on %s done (%.1f s of robot time)", plan.index, sample, run["duration_s"])
+
+
+def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, Any]:
+    """Table II figures of one sample in the seed's units (RMSE ×1e-3, σ ×1e-2)."""
+    try:
+        (res,) = compare(manual, auto, manual_stage="manual", auto_stage="scan", manual_fallback=False)
+    except (AnalysisError, ValueError) as exc:
+        return {"error": str(exc)}
+    return {"rmse": res.rmse * 1e3, "angle": res.angle_deg, "sigma_manual": res.sigma_manual * 1e2,
+            "sigma_auto": res.sigma_auto * 1e2, "n_manual": res.n_manual, "n_auto": res.n_auto,
+            "intensity_pct_manual": res.intensity_pct_manual, "intensity_pct_auto": res.intensity_pct_auto}
+
+
+def _sample_block(records: list[TrialRecord], spectra: dict[str, Any]) -> dict[str, Any]:
+    block = summary(records)
+    block["spectra"] = spectra
+    return block
+
+
+def run_campaign(cfg: EvalConfig) -> dict[str, Any]:
+    """Run the whole campaign; returns the result mapping (see the module docstring)."""
+    servo = _servo_tuning()
+    result: dict[str, Any] = {"config": {"samples": cfg.samples, "seed": cfg.seed, "perception": cfg.perception,
+                                         "trials": {s: cfg.trials_for(s) for s in cfg.samples}},
+                              "samples": {}, "ablation": {}, "jacobian": {},
+                              "seed_paper": {"table_i": SEED_TABLE_I, "table_ii": SEED_TABLE_II,
+                                             "approach": SEED_APPROACH}}
+    with System(cfg, "main") as sys_:
+        for sample in cfg.samples:
+            tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": cfg.trials_for(sample), "seed": cfg.seed})
+            records = run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
+            auto = [s for s in sys_.take_spectra() if s.sample_id == sample]
+            manual_passes(sys_.client, sample, cfg)
+            manual = [s for s in sys_.take_spectra() if s.sample_id == sample]
+            result["samples"][sample] = _sample_block(records, spectra_figures(manual, auto))
+            log.info("%s: success %.0f%%", sample, 100 * result["samples"][sample]["success_rate"])
+    if cfg.ablation_trials:
+        with System(cfg, "ablation", "--set mixer.height_compensation=false") as sys_:
+            records = []
+            for i, sample in enumerate(cfg.samples):
+                n = cfg.ablation_trials // len(cfg.samples) + (i < cfg.ablation_trials % len(cfg.samples))
+                tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n, "seed": cfg.seed})
+                records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
+            result["ablation"] = summary(records)
+    for method in cfg.jacobian_methods if cfg.jacobian_trials else []:
+        with System(cfg, f"jacobian-{method}", f"--set jacobian.method={method}") as sys_:
+            records = []
+            for sample in cfg.samples:
+                n = max(1, cfg.jacobian_trials // len(cfg.samples))
+                tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n, "seed": cfg.seed})
+                records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
+            result["jacobian"][method] = summary(records)
+    gmm_rows = [r for s in result["samples"].values() for r in s["rows"]]
+    result["jacobian"]["gmm-lls"] = {"success_rate": float(np.mean([r["success"] for r in gmm_rows]))
+                                     if gmm_rows else float("nan"), "trials": len(gmm_rows)}
+    return result
+
+
+def _f(v: Any, d: int = 2) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.{d}f}"
+
+
+def tables(result: dict[str, Any]) -> str:
+    """The seed's tables with our values beside (Markdown)."""
+    out = ["## Table I: scan tracking error (px) and Cartesian speed (mm/s) — ours / seed", "",
+           "| sample | trials | success | P mean | L mean | P p90 | L p90 | speed mean | speed std |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for sample, b in result["samples"].items():
+        seed = SEED_TABLE_I.get(sample, (float("nan"),) * 6)
+        te, sp = b["track_err_px"], b["speed_mm_s"]
+        ours = (te["tip"]["mean"], te["light"]["mean"], te["tip"]["p90"], te["light"]["p90"], sp["mean"], sp["std"])
+        cells = " | ".join(f"{_f(o)} / {_f(s)}" for o, s in zip(ours, seed, strict=True))
+        out.append(f"| {sample} | {b['trials']} | {_f(100 * b['success_rate'], 0)} % | {cells} |")
+    out += ["", "## Approach — ours (seed: median 3.73 s, p90 5.13 s, end point < 1.29 px, height ≤ 1 mm)", "",
+            "| sample | time median (s) | time p90 (s) | end point median / max (px) | height err median / max (mm) |",
+            "|---|---|---|---|---|"]
+    for sample, b in result["samples"].items():
+        at, ae, ah = b["approach_time_s"], b["approach_end_px"], b["approach_height_err_mm"]
+        out.append(f"| {sample} | {_f(at['median'])} | {_f(at['p90'])} | {_f(ae['median'])} / {_f(ae['max'])} | "
+                   f"{_f(ah['median'])} / {_f(ah['max'])} |")
+    out += ["", "## Table II: spectra, manual vs automatic — ours / seed", "",
+            "| sample | RMSE ×1e-3 | angle | σ_M ×1e-2 | σ_A ×1e-2 | σ_A < σ_M |", "|---|---|---|---|---|---|"]
+    for sample, b in result["samples"].items():
+        sp, seed = b["spectra"], SEED_TABLE_II.get(sample, (float("nan"),) * 4)
+        if "error" in sp:
+            out.append(f"| {sample} | {sp['error']} | | | | |")
+            continue
+        ours = (sp["rmse"], sp["angle"], sp["sigma_manual"], sp["sigma_auto"])
+        cells = " | ".join(f"{_f(o, 3)} / {_f(s, 3)}" for o, s in zip(ours, seed, strict=True))
+        out.append(f"| {sample} | {cells} | {'yes' if sp['sigma_auto'] < sp['sigma_manual'] else 'no'} |")
+    if result.get("ablation"):
+        ab = result["ablation"]
+        out += ["", f"## Height compensation off: {ab['trials']} trials, success {_f(100 * ab['success_rate'], 0)} % "
+                "(seed: 10/10 failed)", ""] + [f"- {r}" for r in ab.get("failures", [])]
+    if result.get("jacobian"):
+        out += ["", "## Jacobian estimators (same start poses)", "", "| method | trials | success |", "|---|---|---|"]
+        for method, b in result["jacobian"].items():
+            out.append(f"| {method} | {b['trials']} | {_f(100 * b['success_rate'], 0)} % |")
+    return "\n".join(out) + "\n"
+
+
+def write_outputs(result: dict[str, Any], json_path: str | None, report_dir: str | None) -> str:
+    """Write the JSON and the Markdown tables; return the tables."""
+    text = tables(result)
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(result, indent=2, default=_json_default) + "\n")
+    if report_dir:
+        Path(report_dir).mkdir(parents=True, exist_ok=True)
+        (Path(report_dir) / "eval.md").write_text("# drs eval\n\n" + text)
+    return text
+
+
+def _json_default(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return str(v)
+
+
+__all__ = ["EvalConfig", "run_campaign", "tables", "write_outputs"]
