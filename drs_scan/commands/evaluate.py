@@ -6,8 +6,6 @@ import argparse
 
 from common.config import apply_overrides, from_dict
 
-from ..evaluation import EvalConfig, run_campaign, write_outputs
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="run the evaluation campaign and print the seed's tables beside ours")
@@ -25,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    from ..evaluation import EvalConfig, run_campaign, write_outputs  # heavy: only when evaluating
+
     data: dict = {}
     for name in ("samples", "trials", "seed", "manual_passes", "ablation_trials", "jacobian_trials", "perception"):
         value = getattr(args, name)
