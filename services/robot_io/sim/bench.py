@@ -1,5 +1,6 @@
 """Timing of the twin: per-frame render cost of each camera, physics cost per control step, how
-distinct wrist frames 1 mm apart in height are, and the real-time factor of a robot_io-like
+distinct wrist frames 1 mm apart in height are, how well the light decal fits the tissue, and
+the real-time factor of a robot_io-like
 loop (200 Hz steps, both cameras at 30 Hz of robot time) with rendering on the simulation
 thread versus in the render workers.
 
@@ -88,6 +89,31 @@ def wrist_separation(twin: MujocoTwin, step_mm: float = 1.0) -> dict[str, float]
     return out
 
 
+def decal_fit(twin: MujocoTwin, per_sample: int = 12) -> dict[str, float]:
+    """How well the flat light decal sits on the uneven tissue, over random tip positions on
+    each sample at heights 0, 10, 20 and 40 mm: how far it floats above the surface at its centre
+    (mm), and how far the light-mask centroid lies from the truth light pixel (px)."""
+    rng = np.random.default_rng(0)
+    lifts, offsets = [], {0.0: [], 40.0: []}
+    for sid in twin.sample_ids:
+        g = twin.samples[sid]
+        for k in range(per_sample):
+            x, y = np.array(g.centre_xy_m) + rng.uniform(-0.025, 0.025, 2)
+            h = (0.0, 10.0, 20.0, 40.0)[k % 4]
+            twin.place_tip(np.array([x, y, twin.surface_z_m(x, y) + h / 1000.0]))
+            snap = twin.snapshot()
+            lifts.append(float(snap.decal_pos[0, 2]) * 1e3)
+            if h in offsets:
+                vs, us = np.nonzero(twin.scene_labels(snap).light_mask)
+                u, v = twin.truth().light_px
+                offsets[h].append(float(np.hypot(us.mean() - u, vs.mean() - v)))
+    out = {"lift_median_mm": round(float(np.median(lifts)), 2), "lift_max_mm": round(max(lifts), 2)}
+    for h, values in offsets.items():
+        out[f"mask_centroid_offset_h{int(h)}_median_px"] = round(float(np.median(values)), 2)
+        out[f"mask_centroid_offset_h{int(h)}_max_px"] = round(max(values), 2)
+    return out
+
+
 def run(seconds: float) -> dict[str, object]:
     """All measurements, as a JSON-ready mapping."""
     with MujocoTwin(TwinConfig()) as twin:
@@ -102,6 +128,7 @@ def run(seconds: float) -> dict[str, object]:
             "step_5ms_in_contact": _per_call_ms(twin.step, 400),
         }
         result["wrist_min_difference_1mm_grey_levels"] = wrist_separation(twin)
+        result["light_decal_fit"] = decal_fit(twin)
         # alternate the two modes, so a change in the machine's load hits both alike
         runs: dict[str, list[dict[str, float]]] = {"loop_render_on_sim_thread": [], "loop_render_in_workers": []}
         for _ in range(2):

@@ -455,9 +455,10 @@ class MujocoTwin:
             rgba = np.zeros((n_geoms, 4))
             return spot.centre_m, quat, pos, size, rgba
         layout = spot.layout
-        visible = layout.rgba[:, 3] > 0
-        radius = float(np.max(layout.radii_m[visible])) if visible.any() else 0.0
-        lift = self._decal_lift(spot, radius) + 1e-4
+        # Float the decal so the surface does not poke through its bright, labelled part; the
+        # faint outer halo may dip into a bump (lifting it clear too would float the whole spot
+        # millimetres above strongly curved tissue, away from where the light meets it).
+        lift = self._decal_lift(spot, float(np.max(layout.radii_m[layout.lit]))) + 1e-4
         pos[:, 2] = lift + _DECAL_LAYER_GAP_M * np.arange(n_geoms)
         size[:, 0] = np.maximum(layout.radii_m, 1e-5)
         mujoco.mju_quatZ2Vec(quat, spot.normal)

@@ -64,8 +64,10 @@ def test_light_spot_is_visible_in_the_scene_near_the_tip(twin: MujocoTwin) -> No
         mask = twin.scene_light_mask()
         vs, us = np.nonzero(mask)
         assert mask.sum() > 50
-        # the spot surrounds the point where the probe axis meets the surface, near the tip
-        assert np.hypot(us - truth.light_px[0], vs - truth.light_px[1]).min() < 3.0
+        # the spot surrounds the point where the probe axis meets the surface (the tube may hide
+        # its middle), near the tip
+        assert us.min() < truth.light_px[0] < us.max() and vs.min() < truth.light_px[1] < vs.max()
+        assert np.hypot(us.mean() - truth.light_px[0], vs.mean() - truth.light_px[1]) < 4.0
         # ... which is the tip itself at the contact plane and ~1 px per mm of height away from it
         assert np.hypot(*(np.array(truth.light_px) - truth.tip_px)) < 2.0 * abs(height_mm) + 1.0
         assert image[mask].mean() > dark[mask].mean() + 60  # brighter than the same tissue unlit
