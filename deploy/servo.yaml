@@ -37,6 +37,7 @@ height_pid:
   integral_limit_mm_s: 5.0
   max_speed_m_s: 0.012
   d_filter_s: 0.05
+  integrate_band_mm: 2.0
 mixer:
   samples:
     liver_phantom:
@@ -63,10 +64,12 @@ mixer:
   beta_min: null
   descent_min_m_s: 0.002
   descent_gain_per_s: 1.5
+  height_compensation: true
 stages:
   approach_tol_px: 2.0
   height_band_mm: 0.5
   dwell_s: 0.3
+  settle_filter_s: 0.1
   approach_timeout_s: 30.0
   scan_lead_soft_px: 6.0
   scan_lead_max_px: 15.0

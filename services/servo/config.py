@@ -77,6 +77,7 @@ class HeightPidConfig:
     integral_limit_mm_s: float = 5.0
     max_speed_m_s: float = 0.012
     d_filter_s: float = 0.05
+    integrate_band_mm: float = 2.0  # the integral runs only while |h* - h| <= this (anti-windup)
 
 
 @dataclass
@@ -119,7 +120,8 @@ class MixerConfig:
     ``[alpha, 1]`` (pressing in, ``d < 0``, hands the most control to height compensation while
     keeping the alpha floor); a number clamps to ``[beta_min, 1]`` instead.
     ``descent_*`` limit the downward speed near contact: ``|v_z down| <= descent_min_m_s +
-    descent_gain_per_s * max(d, 0)``."""
+    descent_gain_per_s * max(d, 0)``. ``height_compensation: false`` switches height
+    compensation off (``beta = 1``: visual servo alone; the seed's ablation)."""
 
     samples: dict[str, SampleTuning] = field(default_factory=_twin_tuning)
     default: SampleTuning = field(default_factory=SampleTuning)
@@ -127,17 +129,21 @@ class MixerConfig:
     beta_min: float | None = None
     descent_min_m_s: float = 0.002
     descent_gain_per_s: float = 1.5
+    height_compensation: bool = True
 
 
 @dataclass
 class StageConfig:
     """Stage machine. Approach ends when both features are within ``approach_tol_px`` of the
-    line start and ``|h - h*| <= height_band_mm`` for ``dwell_s``. The scan moves the image
-    target along the line so the tip's horizontal speed is the target's ``speed_mm_s``."""
+    line start and ``|h - h*| <= height_band_mm`` for ``dwell_s``; the feature error of that
+    check is low-passed over ``settle_filter_s`` (noise of single frames does not reset the
+    dwell). The scan moves the image target along the line so the tip's horizontal speed is the
+    target's ``speed_mm_s``."""
 
     approach_tol_px: float = 2.0
     height_band_mm: float = 0.5
     dwell_s: float = 0.3
+    settle_filter_s: float = 0.1  # low-pass (robot time) on the feature error for the settle check
     approach_timeout_s: float = 30.0
     scan_lead_soft_px: float = 6.0  # the target slows down when the tip lags more than this
     scan_lead_max_px: float = 15.0  # ... and stops when it lags this much

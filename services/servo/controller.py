@@ -109,6 +109,7 @@ class ServoController:
         self._outcome = Stage.DONE
         self._last_cmd: np.ndarray | None = None
         self._error = np.zeros(4)
+        self._settle_err: np.ndarray | None = None  # low-passed feature error (settle check)
         self._d_mm = 0.0
         self._beta = 1.0
 
@@ -207,6 +208,7 @@ class ServoController:
         self.reason = reason
         self._stage_since_ns = self.now_ns()
         self._settled_since_ns = None
+        self._settle_err = None
         self._last_cmd = None
         self.ibvs.reset()
         self.hc.reset()
@@ -317,16 +319,28 @@ class ServoController:
         a_vs = self.ibvs.action(j_inv, e, dt)
         d = self.height.height_mm - tune.h_star_mm
         self._d_mm = d
-        a_hc = self.hc.action(self.height.height_mm, tune.h_star_mm, dt)
-        beta = blend_weight(d, tune, self.cfg.mixer.beta_min)
+        if self.cfg.mixer.height_compensation:
+            a_hc = self.hc.action(self.height.height_mm, tune.h_star_mm, dt)
+            beta = blend_weight(d, tune, self.cfg.mixer.beta_min)
+        else:  # the seed's ablation: visual servo alone
+            a_hc, beta = np.zeros(3), 1.0
         self._beta = beta
         v = mix(a_vs, a_hc, beta)
         if rate_px_s > 0:
             ff = feedforward(j_inv, self.line.direction * rate_px_s)
             v = v + np.array([ff[0], ff[1], 0.0])  # along the surface; height comp. owns z
         v = final_limit(limit_descent(v, d, self.cfg.mixer), self.cfg.ibvs.max_speed_m_s)
+        self._filter_error(e, dt)
         self._check_progress(e, d, tune)
         return v
+
+    def _filter_error(self, e: np.ndarray, dt: float) -> None:
+        """Low-pass the feature error over ``stages.settle_filter_s`` of robot time."""
+        tau = self.cfg.stages.settle_filter_s
+        if self._settle_err is None or tau <= 0:
+            self._settle_err = np.array(e, float)
+        elif dt > 0:
+            self._settle_err = self._settle_err + dt / (tau + dt) * (e - self._settle_err)
 
     def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
         """Advance the image target along the line so the tip moves at the set speed."""
@@ -374,7 +388,9 @@ class ServoController:
             self.abort(f"pressed in {-d_mm:.1f} mm below h* (limit {c.max_press_mm} mm)")
             return
         if self.stage == Stage.APPROACH:
-            settled = (max(err_tip, err_light) <= c.approach_tol_px and abs(d_mm) <= c.height_band_mm)
+            f = self._settle_err if self._settle_err is not None else e
+            settled = (max(float(np.linalg.norm(f[:2])), float(np.linalg.norm(f[2:]))) <= c.approach_tol_px
+                       and abs(d_mm) <= c.height_band_mm)
             if not settled:
                 self._settled_since_ns = None
             elif self._settled_since_ns is None:

@@ -34,9 +34,14 @@ def blend_weight(d_mm: float, tuning: SampleTuning, beta_min: float | None = Non
 
 
 class HeightCompensator:
-    """``a_HC``: a PID on the height error ``h* - h`` (mm) → vertical tip velocity (m/s, +z up)."""
+    """``a_HC``: a PID on the height error ``h* - h`` (mm) → vertical tip velocity (m/s, +z up).
+
+    The integral only runs while ``|h* - h| <= integrate_band_mm`` (conditional integration):
+    during a descent from far above, an integral of the large error would otherwise saturate and
+    press the probe in after touch-down until it unwound."""
 
     def __init__(self, cfg: HeightPidConfig) -> None:
+        self.band_mm = cfg.integrate_band_mm
         self.pid = Pid(PidGains(kp=cfg.kp_m_s_per_mm, ki=cfg.ki_m_s2_per_mm, kd=cfg.kd_m_per_mm,
                                 integral_limit=cfg.integral_limit_mm_s, output_limit=cfg.max_speed_m_s,
                                 d_filter_s=cfg.d_filter_s))
@@ -47,7 +52,8 @@ class HeightCompensator:
 
     def action(self, height_mm: float, h_star_mm: float, dt_s: float) -> np.ndarray:
         """(3,) world velocity, only z non-zero."""
-        vz = float(self.pid.update(h_star_mm - height_mm, dt_s)[0])
+        err = h_star_mm - height_mm
+        vz = float(self.pid.update(err, dt_s, integrate=abs(err) <= self.band_mm)[0])
         return np.array([0.0, 0.0, vz])
 
 

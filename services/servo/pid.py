@@ -37,13 +37,15 @@ class Pid:
         self._prev: np.ndarray | None = None
         self._d = np.zeros(self.dim)
 
-    def update(self, error: np.ndarray | float, dt_s: float, kp: float | None = None) -> np.ndarray:
+    def update(self, error: np.ndarray | float, dt_s: float, kp: float | None = None,
+               integrate: bool = True) -> np.ndarray:
         """One step: returns ``kp e + ki ∫e + kd de/dt`` (norm-limited). A non-positive ``dt_s``
-        (repeated or reordered stamp) gives the proportional and held terms only."""
+        (repeated or reordered stamp) gives the proportional and held terms only;
+        ``integrate=False`` holds the integral (conditional integration, anti-windup)."""
         g = self.gains
         e = np.atleast_1d(np.asarray(error, float))
         if dt_s > 0:
-            if g.ki:
+            if g.ki and integrate:
                 self.integral = np.clip(self.integral + e * dt_s, -g.integral_limit, g.integral_limit)
             if self._prev is not None and g.kd:
                 raw = (e - self._prev) / dt_s

@@ -3,11 +3,16 @@ tissue, recording features, their rates and the tip velocity.
 
 Each episode places the tip at a random start (x, y, height above the surface) and then moves it
 in constant-velocity segments of random direction, speed and duration, reflected at the
-exploration box so it stays inside. The loop runs on the robot clock of whatever it is linked
-to: robot_io over the bus (:class:`BusLink`: twists on ``keys.twist``, ``place`` queries; robot_io
-must be configured not to require servo's liveliness) or the in-process fake plant
-(:class:`PlantLink`, for tests and offline checks). Only robot state and perception features
-are used, as on the real system.
+exploration box so it stays inside. Heights are relative to the surface below the tip as
+perception measures it (``Height``): the surface estimate is renewed after every segment, and a
+segment ends early when the measured height leaves the box by more than ``height_guard_mm``
+(moving further out), so an uneven sample is neither pressed in too far nor left behind.
+
+The loop runs on the robot clock of whatever it is linked to: robot_io over the bus
+(:class:`BusLink`: twists on ``keys.twist``, ``place`` queries; robot_io must be configured not
+to require servo's liveliness) or the in-process fake plant (:class:`PlantLink`, for tests and
+offline checks). Only robot state and perception outputs (features, height) are used, as on the
+real system.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -25,7 +30,7 @@ from common.clock import NS_PER_S, s_to_ns
 from common.codec import DecodeCounter
 from common.errors import BusError, QueryError, SafetyError
 from common.keys import Keys
-from common.schemas import Features, RobotMode, RobotState, Twist
+from common.schemas import Features, Height, RobotMode, RobotState, Twist
 
 from ..plant import FakePlant
 from .dataset import JacobianData, RawRecording, build_samples
@@ -46,6 +51,7 @@ class ExploreConfig:
     height_mm: list[float] = field(default_factory=lambda: [-1.0, 35.0])
     vertical_share: float = 0.7  # scale of the vertical component of a random direction
     settle_s: float = 0.3
+    height_guard_mm: float = 1.0  # a segment ends when the measured height leaves the box by this
     twist_hz: float = 50.0
     window_s: float = 0.2
     skip_s: float = 0.15
@@ -62,7 +68,7 @@ class Link(Protocol):
         """Command a tip velocity."""
 
     def inputs(self) -> list[object]:
-        """New RobotState/Features messages (waits a little for some to arrive)."""
+        """New RobotState/Features/Height messages (waits a little for some to arrive)."""
 
 
 class Explorer:
@@ -99,14 +105,16 @@ def collect(link: Link, cfg: ExploreConfig, progress: Iterator[int] | None = Non
     """Run ``cfg.episodes`` exploration episodes on ``link`` and build the data set."""
     ex = Explorer(cfg)
     raw = RawRecording()
-    state: dict[str, RobotState | None] = {"rs": None}
+    state: dict[str, Any] = {"rs": None, "h": None}
     episodes = progress if progress is not None else iter(range(cfg.episodes))
     for ep in episodes:
         x, y, h = ex.start()
         link.place(x, y, h)
+        state["h"] = None
         rs = _run_for(link, raw, state, None, cfg.settle_s, cfg, record=False)
-        surface_z = rs.tip_pos_m[2] - h / 1000.0
         for _ in range(cfg.segments_per_episode):
+            h_now = state["h"].height_mm if state["h"] is not None else h
+            surface_z = rs.tip_pos_m[2] - h_now / 1000.0  # the surface below the tip, as measured
             v, dur = ex.segment(np.asarray(rs.tip_pos_m), surface_z)
             t0 = rs.stamp_ns
             rs = _run_for(link, raw, state, v, dur, cfg, record=True)
@@ -115,14 +123,27 @@ def collect(link: Link, cfg: ExploreConfig, progress: Iterator[int] | None = Non
     return build_samples(raw, cfg.window_s, cfg.skip_s), raw
 
 
-def _run_for(link: Link, raw: RawRecording, state: dict[str, RobotState | None], v: np.ndarray | None,
+def _leaving_box(h_mm: float, h_start_mm: float | None, cfg: ExploreConfig) -> bool:
+    """True when the measured height is outside the box by the guard and still moving out."""
+    lo, hi = cfg.height_mm[0] - cfg.height_guard_mm, cfg.height_mm[1] + cfg.height_guard_mm
+    ref = h_start_mm if h_start_mm is not None else h_mm
+    return (h_mm < lo and h_mm < ref) or (h_mm > hi and h_mm > ref)
+
+
+def _run_for(link: Link, raw: RawRecording, state: dict[str, Any], v: np.ndarray | None,
              duration_s: float, cfg: ExploreConfig, record: bool) -> RobotState:
-    """Command ``v`` (or nothing) for ``duration_s`` of robot time; record inputs if asked."""
+    """Command ``v`` (or nothing) for ``duration_s`` of robot time; record inputs if asked. A
+    moving segment ends early when the measured height leaves the box (see the module doc)."""
     period = int(NS_PER_S / cfg.twist_hz)
     t_start: int | None = None
     last_sent: int | None = None
+    h_start = state["h"].height_mm if state["h"] is not None else None
     while True:
         for msg in link.inputs():
+            if isinstance(msg, Height):
+                if msg.valid and np.isfinite(msg.height_mm):
+                    state["h"] = msg
+                continue
             if isinstance(msg, RobotState):
                 _check_robot(msg)
                 state["rs"] = msg
@@ -140,6 +161,8 @@ def _run_for(link: Link, raw: RawRecording, state: dict[str, RobotState | None],
         if t_start is None:
             t_start = now
         if now - t_start >= s_to_ns(duration_s):
+            return rs
+        if v is not None and state["h"] is not None and _leaving_box(state["h"].height_mm, h_start, cfg):
             return rs
         if v is not None and (last_sent is None or now - last_sent >= period):
             link.send(v)
@@ -164,6 +187,7 @@ class BusLink:
         self.bus, self.keys = bus, keys
         self.states = bus.subscribe(keys.robot_state, capacity=256)
         self.features = bus.subscribe(keys.features, capacity=64)
+        self.heights = bus.subscribe(keys.height, capacity=64)
         self.decoder = DecodeCounter(log)
         self.timeout_s, self.wait_s = query_timeout_s, wait_s
         self.seq = 0
@@ -186,6 +210,7 @@ class BusLink:
         self._ask("place", {"x_m": x_m, "y_m": y_m, "height_mm": height_mm})
         self.states.drain()
         self.features.drain()
+        self.heights.drain()
         self._last_wall = time.monotonic()
 
     def send(self, v_m_s: np.ndarray) -> None:
@@ -208,6 +233,10 @@ class BusLink:
             f = self.decoder.decode(item.key, item.payload, Features)
             if f is not None:
                 out.append(f)
+        for item in self.heights.drain():
+            h = self.decoder.decode(item.key, item.payload, Height)
+            if h is not None:
+                out.append(h)
         out.sort(key=lambda m: m.stamp_ns)  # type: ignore[attr-defined]
         return out
 

@@ -12,6 +12,7 @@ centre.
 
 from __future__ import annotations
 
+import glob
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -93,9 +94,31 @@ class JacobianData:
         return p
 
     @classmethod
+    def concat(cls, parts: list[JacobianData]) -> JacobianData:
+        """One data set from several (episode ids renumbered so they stay distinct)."""
+        if not parts:
+            raise ValidationError("no data sets to concatenate")
+        episodes, offset = [], 0
+        for d in parts:
+            episodes.append(d.episode + offset)
+            offset += int(d.episode.max()) + 1 if len(d) else 0
+        cat = lambda name: np.concatenate([getattr(d, name) for d in parts])  # noqa: E731
+        return cls(cat("s"), cat("s_dot"), cat("v"), cat("x"), np.concatenate(episodes), cat("stamp_ns"))
+
+    @classmethod
     def load(cls, path: str | Path) -> JacobianData:
-        """Read a file written by :meth:`save`."""
-        p = Path(path)
+        """Read a file written by :meth:`save`. A glob pattern (``data/jacobian/twin_*.npz``)
+        or comma-separated paths load several files as one data set (:meth:`concat`)."""
+        text = str(path)
+        if any(ch in text for ch in "*?[,"):
+            names = sorted({m for part in text.split(",") if part for m in glob.glob(part)})
+            if not names:
+                raise ConfigError(f"no Jacobian data files match {text!r}")
+            return cls.concat([cls._load_one(Path(n)) for n in names])
+        return cls._load_one(Path(path))
+
+    @classmethod
+    def _load_one(cls, p: Path) -> JacobianData:
         if not p.exists():
             raise ConfigError(f"Jacobian data {p} does not exist (record one with `drs jacobian collect`)")
         try:

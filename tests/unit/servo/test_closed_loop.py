@@ -96,8 +96,7 @@ def test_without_height_compensation_the_contact_height_is_missed(bias_px: float
         return np.asarray(tr.height_mm)
 
     no_hc = ServoConfig()
-    no_hc.height_pid.kp_m_s_per_mm = no_hc.height_pid.ki_m_s2_per_mm = 0.0
-    no_hc.mixer.beta_min = 1.0
+    no_hc.mixer.height_compensation = False  # the config switch: visual servo alone
     with_hc = heights_mm(ServoConfig())
     assert abs(with_hc[-60:].mean()) < 0.5 and with_hc.min() > -1.0
     h = heights_mm(no_hc)

@@ -108,6 +108,17 @@ def test_height_compensation_pushes_towards_h_star() -> None:
     assert np.array_equal(hc.action(1.0, 0.0, 0.03)[:2], [0.0, 0.0])
 
 
+def test_height_integral_runs_only_near_h_star_so_a_long_descent_does_not_wind_it_up() -> None:
+    hc = HeightCompensator(HeightPidConfig(kp_m_s_per_mm=0.0, ki_m_s2_per_mm=0.002, integrate_band_mm=2.0,
+                                           integral_limit_mm_s=5.0, max_speed_m_s=0.012))
+    for _ in range(100):  # 3 s of descent from 30 mm above: outside the band, no integration
+        hc.action(30.0, 0.0, 0.03)
+    assert hc.action(0.0, 0.0, 0.03)[2] == 0.0  # touch-down: nothing wound up to press the probe in
+    for _ in range(10):  # 0.3 s at 1 mm above: integrates
+        v = hc.action(1.0, 0.0, 0.03)
+    assert v[2] == pytest.approx(-0.002 * 1.0 * 0.3, rel=1e-6)
+
+
 def test_mix_and_limits() -> None:
     a_vs, a_hc = np.array([0.01, 0.0, -0.01]), np.array([0.0, 0.0, 0.004])
     assert np.allclose(mix(a_vs, a_hc, 0.25), [0.0025, 0.0, -0.0025 + 0.003])

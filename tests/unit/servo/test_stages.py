@@ -75,7 +75,11 @@ def test_idle_commands_nothing(fd: Feeder) -> None:
     assert all(c is None for c in fd.cmds)
 
 
-def test_idle_to_approach_to_scan_after_dwell(fd: Feeder) -> None:
+def test_idle_to_approach_to_scan_after_dwell() -> None:
+    cfg = ServoConfig()
+    cfg.stages.settle_filter_s = 0.0  # the raw error: the dwell alone decides
+    fd = Feeder(cfg)
+    fd.run(0.1)
     fd.s = [330.0, 230.0, 330.0, 250.0]
     fd.h = 5.0
     assert fd.submit() is None
@@ -88,6 +92,29 @@ def test_idle_to_approach_to_scan_after_dwell(fd: Feeder) -> None:
     assert fd.stage == Stage.APPROACH  # dwell 0.3 s not over yet
     fd.run(0.2)
     assert fd.stage == Stage.SCAN
+
+
+def test_settle_check_low_passes_the_error_so_single_noisy_frames_do_not_reset_the_dwell() -> None:
+    cfg = ServoConfig()
+    cfg.stages.approach_tol_px = 1.0
+    fd = Feeder(cfg)
+    fd.run(0.1)
+    fd.h = 0.0
+    fd.submit()
+    rng = np.random.default_rng(0)
+    for _ in range(60):  # 2 s on target with 0.5 px noise: |e| > 1 px in ~25 % of the frames
+        fd.s = list(np.array(START + START) + rng.normal(0, 0.5, 4))
+        fd.step()
+    assert fd.stage == Stage.SCAN
+    cfg.stages.settle_filter_s = 0.0
+    raw = Feeder(cfg)
+    raw.run(0.1)
+    raw.submit()
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        raw.s = list(np.array(START + START) + rng.normal(0, 0.5, 4))
+        raw.step()
+    assert raw.stage == Stage.APPROACH  # the unfiltered check keeps restarting the dwell
 
 
 def test_approach_needs_the_height_band(fd: Feeder) -> None:

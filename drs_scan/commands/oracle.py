@@ -1,0 +1,235 @@
+"""Oracle perception and closed-loop trials on the twin (test and evaluation tools).
+
+- ``drs oracle [--set key=value ...] [--listen EP]``: the oracle perception process
+  (:mod:`drs_scan.oracle`): truth in, perception-like features and height out.
+- ``drs twin-up``: launch robot_io on the twin with its cameras off, the oracle as perception
+  and (unless ``--no-servo``) servo, on free loopback ports; print the endpoints and stay up until
+  SIGINT/SIGTERM (e.g. for ``drs --connect ... jacobian collect``, with ``--no-servo``).
+- ``drs twin-trials``: the same system, then :func:`drs_scan.trials.run_trials` on each sample;
+  writes ``summary.json`` (campaign figures, per-trial rows, the command) and ``series.npz``.
+
+robot_io and servo run under supervisord (:mod:`drs_scan.launch`, ``drs up``'s launcher) in a run
+directory of their own; the oracle is a subprocess of this command (it is not one of the
+system's programs). Per-service settings: ``--robot-set``, ``--servo-set``, ``--oracle-set``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+SAMPLES = ("liver_phantom", "stomach_phantom", "rump_steak", "lamb_liver")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class TwinSystem:
+    """What to launch: robot_io on the twin (cameras off), the oracle, optionally servo."""
+
+    run_dir: str
+    servo: bool = True
+    real_time_factor: float = 1.0
+    truth_hz: float = 100.0
+    robot_set: list[str] = field(default_factory=list)
+    servo_set: list[str] = field(default_factory=list)
+    oracle_set: list[str] = field(default_factory=list)
+    ready_timeout_s: float = 120.0
+
+    def robot_args(self) -> list[str]:
+        """robot_io's overrides: sim backend, cameras off, pacing, truth rate, liveliness."""
+        sets = ["backend=sim", "scene.enabled=false", "wrist.enabled=false",
+                f"real_time_factor={self.real_time_factor}", f"truth_hz={self.truth_hz}"]
+        if not self.servo:
+            sets.append("safety.require_servo_liveliness=false")
+        return [a for s in sets + self.robot_set for a in ("--set", s)]
+
+
+@contextmanager
+def twin_system(spec: TwinSystem) -> Iterator[Any]:
+    """Launch the system; yields the :class:`drs_scan.launch.LaunchConfig` (its endpoints)."""
+    from common.bus import ZenohBus
+    from common.keys import Keys
+
+    from .. import launch
+
+    lcfg = launch.load_launch_config()
+    lcfg.run_dir = spec.run_dir
+    lcfg.ports = {s: _free_port() for s in launch.SERVICES}
+    lcfg.services = ["robot_io"] + (["servo"] if spec.servo else [])
+    lcfg.ready_timeout_s = spec.ready_timeout_s
+    lcfg.extra_args = {"robot_io": " ".join(spec.robot_args()),
+                       "servo": " ".join(a for s in spec.servo_set for a in ("--set", s))}
+    logs = Path(spec.run_dir) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, DRS_ZENOH_CONNECT=",".join(lcfg.endpoints()), PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "drs_scan.oracle", "--listen", f"tcp/127.0.0.1:{lcfg.ports['perception']}",
+           *[a for s in spec.oracle_set for a in ("--set", s)]]
+    launch.Supervisor(lcfg).shutdown()  # a supervisord left over in this run directory
+    sup = None
+    with (logs / "oracle.log").open("ab") as oracle_log:
+        oracle = subprocess.Popen(cmd, env=env, stdout=oracle_log, stderr=subprocess.STDOUT)
+        try:
+            sup = launch.up(lcfg)
+            with ZenohBus(launch.client_bus_config(lcfg)) as bus:
+                launch.wait_alive(bus, Keys(), ["oracle"], spec.ready_timeout_s)
+            log.info("twin system up in %s (oracle pid %d)", spec.run_dir, oracle.pid)
+            yield lcfg
+        finally:
+            oracle.terminate()
+            try:
+                oracle.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                log.error("oracle (pid %d) did not stop on SIGTERM: killing it", oracle.pid)
+                oracle.kill()
+                oracle.wait(timeout=10)
+            if sup is not None:
+                sup.shutdown()
+            else:
+                launch.Supervisor(lcfg).shutdown()
+
+
+def _system_from_args(args: argparse.Namespace, servo: bool) -> TwinSystem:
+    return TwinSystem(run_dir=args.run_dir, servo=servo, real_time_factor=args.rtf, truth_hz=args.truth_hz,
+                      robot_set=args.robot_set, servo_set=args.servo_set, oracle_set=args.oracle_set)
+
+
+# ---------------------------------------------------------------------------- commands
+
+
+def cmd_oracle(args: argparse.Namespace) -> int:
+    """Run the oracle perception process."""
+    from ..oracle import main
+
+    argv = [a for s in args.set for a in ("--set", s)]
+    for ep in args.connect:
+        argv += ["--connect", ep]
+    for ep in args.listen:
+        argv += ["--listen", ep]
+    return main(argv)
+
+
+def cmd_twin_up(args: argparse.Namespace) -> int:
+    """Launch and stay up until SIGINT/SIGTERM."""
+    from common.service import stop_event_on_signals
+
+    stop = stop_event_on_signals()
+    with twin_system(_system_from_args(args, servo=not args.no_servo)) as lcfg:
+        print(json.dumps({"connect": lcfg.endpoints(), "run_dir": str(Path(lcfg.run_dir).resolve()),
+                          "servo": not args.no_servo}), flush=True)
+        while not stop.wait(0.5):
+            pass
+    return 0
+
+
+def h_star_for(servo_set: list[str]) -> Any:
+    """A function sample id → the settle height servo uses there (its config plus overrides)."""
+    from common.config import load_config
+    from common.service import DEPLOY_DIR
+    from services.servo.config import SEED_TUNING, ServoConfig
+
+    cfg = load_config(ServoConfig, DEPLOY_DIR / "servo.yaml", servo_set)
+    table = SEED_TUNING if cfg.mixer.use_seed_tuning else cfg.mixer.samples
+    return lambda sample: table.get(sample, cfg.mixer.default).h_star_mm
+
+
+def cmd_twin_trials(args: argparse.Namespace) -> int:
+    """Launch, run the trials on each sample, write the summary and the raw series."""
+    from common.bus import ZenohBus
+
+    from .. import launch
+    from ..client import SystemClient
+    from ..trials import TrialConfig, TrialRecord, run_trials, save_series, summary
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tcfg = TrialConfig(trials=args.trials, seed=args.seed, speed_mm_s=args.speed_mm_s)
+    h_star = h_star_for(args.servo_set)
+    started = time.monotonic()
+    per_sample: dict[str, list[TrialRecord]] = {}
+
+    def progress(rec: TrialRecord) -> None:
+        row = rec.row()
+        print(json.dumps({k: row[k] for k in ("line_id", "success", "reason", "servo_reason", "approach_time_s",
+                                              "approach_end_px", "approach_height_err_mm", "track_err_tip_px_mean",
+                                              "speed_mm_s_std")}), flush=True)
+
+    with twin_system(_system_from_args(args, servo=True)) as lcfg, \
+            ZenohBus(launch.client_bus_config(lcfg)) as bus:
+        client = SystemClient(bus)
+        client.robot("reset", seed=args.twin_seed)
+        for sample in args.samples:
+            per_sample[sample] = run_trials(client, sample, tcfg, h_star_mm=h_star(sample), progress=progress)
+    records = [r for recs in per_sample.values() for r in recs]
+    result = {"command": "drs " + " ".join(sys.argv[1:]), "wall_s": round(time.monotonic() - started, 1),
+              "trial_config": vars(tcfg), "servo_set": args.servo_set, "oracle_set": args.oracle_set,
+              "robot_set": args.robot_set, "real_time_factor": args.rtf,
+              "all": summary(records), "samples": {s: summary(r) for s, r in per_sample.items()}}
+    (out / "summary.json").write_text(json.dumps(result, indent=2, default=_jsonable) + "\n")
+    save_series(records, out / "series.npz")
+    brief = {k: v for k, v in result["all"].items() if k != "rows"}
+    print(json.dumps(brief, default=_jsonable))
+    return 0
+
+
+def _jsonable(x: Any) -> Any:
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON-able: {type(x).__name__}")
+
+
+# ---------------------------------------------------------------------------- registration
+
+
+def _system_options(p: argparse.ArgumentParser, run_dir: str) -> None:
+    p.add_argument("--run-dir", default=run_dir, help="supervisord run directory (logs)")
+    p.add_argument("--rtf", type=float, default=1.0, help="robot_io real-time factor (0 = unpaced)")
+    p.add_argument("--truth-hz", type=float, default=100.0, help="robot_io truth rate (robot time)")
+    p.add_argument("--robot-set", action="append", default=[], metavar="KEY=VALUE", help="robot_io override")
+    p.add_argument("--servo-set", action="append", default=[], metavar="KEY=VALUE", help="servo override")
+    p.add_argument("--oracle-set", action="append", default=[], metavar="KEY=VALUE", help="oracle override")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``oracle``, ``twin-up`` and ``twin-trials``."""
+    p = sub.add_parser("oracle", help="oracle perception: features and height from simulation truth (testing)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="OracleConfig override")
+    p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
+    p.set_defaults(func=cmd_oracle)
+
+    p = sub.add_parser("twin-up", help="robot_io (twin, cameras off) + oracle perception (+ servo), until Ctrl-C")
+    _system_options(p, "runs/twin")
+    p.add_argument("--no-servo", action="store_true",
+                   help="no servo; robot_io moves without its token (Jacobian collection)")
+    p.set_defaults(func=cmd_twin_up)
+
+    p = sub.add_parser("twin-trials", help="closed-loop approach + scan trials on the twin, oracle perception")
+    _system_options(p, "runs/twin-trials")
+    p.add_argument("--out", default="runs/twin-trials/out", help="directory for summary.json and series.npz")
+    p.add_argument("--samples", nargs="+", default=list(SAMPLES), choices=SAMPLES)
+    p.add_argument("--trials", type=int, default=10, help="trials per sample")
+    p.add_argument("--seed", type=int, default=0, help="seed of the lines and start poses")
+    p.add_argument("--twin-seed", type=int, default=0, help="robot_io reset seed")
+    p.add_argument("--speed-mm-s", type=float, default=5.0)
+    p.set_defaults(func=cmd_twin_trials)
