@@ -94,7 +94,8 @@ def decal_fit(twin: MujocoTwin, per_sample: int = 12) -> dict[str, float]:
     each sample at heights 0, 10, 20 and 40 mm: how far it floats above the surface at its centre
     (mm), and how far the light-mask centroid lies from the truth light pixel (px)."""
     rng = np.random.default_rng(0)
-    lifts, offsets = [], {0.0: [], 40.0: []}
+    lifts: list[float] = []
+    offsets: dict[float, list[float]] = {0.0: [], 40.0: []}
     for sid in twin.sample_ids:
         g = twin.samples[sid]
         for k in range(per_sample):
