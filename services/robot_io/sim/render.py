@@ -34,7 +34,7 @@ GREY_WEIGHTS = np.array([0.299, 0.587, 0.114])
 @dataclass(frozen=True)
 class VisualParams:
     """Model-level visual parameters that randomisation changes (cameras, lights, materials,
-    textures). ``version`` changes whenever any of them does."""
+    texture repeats). ``version`` changes whenever any of them does."""
 
     version: int
     cam_pos: np.ndarray
