@@ -218,6 +218,11 @@ class SimCamera:
         out: Future = Future()
 
         def _to_grey(f: Future) -> None:
+            if f.cancelled():
+                out.cancel()
+                return
+            if not out.set_running_or_notify_cancel():
+                return  # the consumer cancelled the grey frame: nothing to deliver
             exc = f.exception()
             if exc is not None:
                 out.set_exception(exc)
