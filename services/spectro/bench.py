@@ -3,10 +3,10 @@
 - ``process_spectra_per_s``: the seed's processing (dark/white correction, Savitzky–Golay, band,
   intensity, fingerprint) on batches of 1024 raw 2048-pixel spectra, one thread;
   ``process_single_per_s``: the same one spectrum at a time (what the service does per sample);
-- ``acquire_hz``: spectra per wall second published by the service (sim backend, FakeBus,
-  recording on) while a driver thread publishes robot state at 200 Hz and truth at 30 Hz paced
+- ``acquire_hz``: rate of the spectra the service published, from their arrival times (intervals
+  between the first and last arrival, wall clock; sim backend, FakeBus, recording on) while a driver thread publishes robot state at 200 Hz and truth at 30 Hz paced
   at real time (``acquire_rtf``: the robot-time/wall-time ratio the driver achieved), for the
-  configured ``rate_hz``; ``acquire_robot_hz`` is the same per robot second; ``acquire_missed``
+  configured ``rate_hz``; ``acquire_robot_hz`` is the same from their stamps (robot clock); ``acquire_missed``
   counts acquisitions due on the robot clock that were not published (0 when the service keeps up);
 - ``acquire_capacity_hz``: spectra per wall second when robot time is stepped as fast as the
   service keeps up (rate 1 kHz of robot time, single thread): the cost of one acquisition
@@ -25,9 +25,10 @@ from typing import Any
 import numpy as np
 
 from common.bus import FakeBus
+from common.codec import decode
 from common.keys import Keys
 from common.rate import WallRate
-from common.schemas import RobotState, ServoStatus, SimTruth
+from common.schemas import RobotState, ServoStatus, SimTruth, Spectrum
 
 from .config import SpectroConfig
 from .scenarios import calibrated_sim
@@ -85,6 +86,7 @@ def bench_acquire_realtime(rate_hz: float, duration_s: float) -> dict[str, float
         svc, bus, keys = _service(rate_hz, tmp)
         stop = threading.Event()
         worker = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+        arrivals = bus.subscribe(keys.spectrum, capacity=100_000)
         worker.start()
         pace = WallRate(200.0)
         start_pub = svc.counters.published
@@ -104,9 +106,14 @@ def bench_acquire_realtime(rate_hz: float, duration_s: float) -> dict[str, float
         worker.join(timeout=5.0)
         published = svc.counters.published - start_pub
         svc.close()
+        got = arrivals.drain()
     robot_s = (i - 1) * 5e-3  # stamp of the last state published
     due = int(robot_s * rate_hz + 1e-9) + 1  # acquisitions due on [0, robot_s] of robot time
-    return {"acquire_hz": published / wall, "acquire_robot_hz": published / (robot_s + 1.0 / rate_hz),
+    # rates from the spectra themselves: intervals between the first and last arrival (wall) and stamp (robot)
+    wall_span = (got[-1].wall_ns - got[0].wall_ns) / 1e9 if len(got) > 1 else float("nan")
+    stamps = [decode(rx.payload, Spectrum).stamp_ns for rx in got]
+    robot_span = (stamps[-1] - stamps[0]) / 1e9 if len(stamps) > 1 else float("nan")
+    return {"acquire_hz": (len(got) - 1) / wall_span, "acquire_robot_hz": (len(stamps) - 1) / robot_span,
             "acquire_configured_hz": rate_hz, "acquire_published": published, "acquire_missed": due - published,
             "acquire_robot_s": robot_s, "acquire_wall_s": wall, "acquire_rtf": robot_s / wall}
 
