@@ -8,7 +8,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	$(VENV)/drs demo
+	$(VENV)/drs demo --scripted --out runs/demo
 
 test: setup
 	$(VENV)/python -m pytest -q
