@@ -1,0 +1,619 @@
+"""Fault injection for drs-scan: what the fault tests (``tests/faults``), the soak benchmark
+(``benchmarks/soak.py``) and ``drs fault ...`` share.
+
+- **Inputs**: :data:`SUBSCRIPTIONS` lists every key each service subscribes to (with a valid
+  example message and whether JSON text is accepted); :func:`junk_payloads` draws malformed and
+  hostile payloads for one of them (no Hypothesis needed: the property-based tests use
+  ``tests/faults/strategies.py``); :func:`query_raw` sends raw bytes to a queryable.
+- **Processes**: :func:`service_pid`, :func:`signal_service` (SIGKILL, SIGSTOP/SIGCONT) on a
+  service run by the supervisor.
+- **Network**: :class:`NetNs` drives ``scripts/netns.sh`` (two namespaces joined by a veth
+  pair): cut and restore the link, starve it with ``tc tbf``.
+- **Streams**: :class:`DelayingBus` wraps a :class:`~common.bus.Bus` and publishes chosen keys
+  late (a perception whose features arrive stale); :func:`flood` publishes a burst.
+- **Measurements on the robot clock**: :class:`StateTrace` keeps every ``RobotState`` and turns
+  it into the outcomes the fault tests check (when the last command was accepted, when the tip
+  stopped, whether it moved again).
+
+Everything measured here comes from message stamps (robot time). Wall time only bounds how long
+a client waits for a process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import logging
+import math
+import os
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from common import codec
+from common.bus import Bus, FakeBus, Inbox, IncomingQuery, LivelinessWatch, QoS, key_matches
+from common.clock import NS_PER_MS, NS_PER_S
+from common.errors import DrsError
+from common.keys import Keys
+from common.schemas import (
+    EStop,
+    Features,
+    Height,
+    Image,
+    Request,
+    RobotState,
+    ServoStatus,
+    SimTruth,
+    Spectrum,
+    Target,
+    Twist,
+)
+
+log = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parent.parent
+NETNS_SCRIPT = ROOT / "scripts" / "netns.sh"
+STOPPED_M_S = 1e-4
+"""Tip speed below which the arm counts as stopped (0.1 mm/s, the fault requirement)."""
+
+
+class FaultError(DrsError):
+    """A fault could not be injected or measured (no such process, no namespace, no data)."""
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def example_messages() -> dict[type, Any]:
+    """One valid, plausible message of each subscribed wire type (the base that junk damages)."""
+    return {
+        RobotState: RobotState(stamp_ns=1_000_000_000, seq=3, q_rad=[0.0, 0.7, 0.0, -1.5, 0.0, 0.9, 0.0],
+                               dq_rad_s=[0.0] * 7, tip_pos_m=[0.6, 0.0, 0.12], tip_quat_wxyz=[0.0, 1.0, 0.0, 0.0],
+                               tip_vel_m_s=[0.0, 0.0, 0.0], cmd_vel_m_s=[0.0, 0.0, 0.0], mode="idle",
+                               sample_id="liver_phantom"),
+        Twist: Twist(stamp_ns=1_000_000_000, seq=0, linear_m_s=[0.001, 0.0, 0.0]),
+        EStop: EStop(engage=False, reason="fuzz", source="faults"),
+        Features: Features(stamp_ns=1_000_000_000, seq=1, tip_px=[320.0, 240.0], light_px=[322.0, 250.0],
+                           tip_cov_px2=[1.0, 0.0, 0.0, 1.0], light_cov_px2=[1.0, 0.0, 0.0, 1.0], tip_valid=True,
+                           light_valid=True),
+        Height: Height(stamp_ns=1_000_000_000, seq=1, height_mm=2.0, sigma_mm=0.1, valid=True),
+        Target: Target(start_px=[300.0, 240.0], end_px=[360.0, 240.0], speed_mm_s=5.0, line_id="fuzz"),
+        ServoStatus: ServoStatus(stamp_ns=1_000_000_000, seq=1, stage="scan", line_id="fuzz"),
+        SimTruth: SimTruth(stamp_ns=1_000_000_000, seq=1, tip_px=[320.0, 240.0], light_px=[322.0, 250.0],
+                           tip_pos_m=[0.6, 0.0, 0.1], light_pos_m=[0.6, 0.0, 0.1], contact_height_mm=0.5,
+                           contact_force_n=0.1, in_contact=True, sample_id="liver_phantom",
+                           surface_xy_m=[0.6, 0.0]),
+        Image: Image.from_array(np.zeros((48, 64, 3), np.uint8), stamp_ns=1_000_000_000, seq=1, camera="scene"),
+        Spectrum: Spectrum(stamp_ns=1_000_000_000, seq=1, wavelength_nm=np.linspace(468, 720, 8),
+                           mu_drs=np.full(8, 0.2), intensity=0.2, stage="scan", line_id="fuzz",
+                           tip_pos_m=[0.6, 0.0, 0.1], integration_time_us=20000, device="SIM"),
+        Request: Request(command="status", args={}),
+    }
+
+
+@dataclass(frozen=True)
+class Subscription:
+    """One key a service subscribes to: the attribute of :class:`~common.keys.Keys` (or a
+    ``robot_cmd:``/``spectro_cmd:``/``servo_cmd:`` queryable), the wire type, JSON accepted."""
+
+    key: str
+    msg_type: type
+    text_ok: bool = False
+
+    @property
+    def is_query(self) -> bool:
+        """True for a queryable (a request, answered with a Reply)."""
+        return ":" in self.key
+
+    def resolve(self, keys: Keys) -> str:
+        """The concrete key expression under ``keys``' prefix."""
+        if ":" in self.key:
+            kind, command = self.key.split(":")
+            return str(getattr(keys, kind)(command))
+        return str(getattr(keys, self.key))
+
+
+ROBOT_COMMANDS = ("reset", "sample", "place", "seed", "handheld", "status", "clear")
+SUBSCRIPTIONS: dict[str, tuple[Subscription, ...]] = {
+    "robot_io": (Subscription("twist", Twist), Subscription("estop", EStop, text_ok=True),
+                 *(Subscription(f"robot_cmd:{c}", Request, text_ok=True) for c in ROBOT_COMMANDS)),
+    "servo": (Subscription("features", Features), Subscription("height", Height),
+              Subscription("robot_state", RobotState), Subscription("target", Target, text_ok=True),
+              Subscription("estop", EStop), Subscription("servo_cmd:status", Request)),
+    "spectro": (Subscription("robot_state", RobotState), Subscription("servo_status", ServoStatus),
+                Subscription("sim_truth", SimTruth),
+                *(Subscription(f"spectro_cmd:{c}", Request, text_ok=True)
+                  for c in ("calibrate", "integration", "status"))),
+    "perception": (Subscription("camera_scene", Image), Subscription("camera_wrist", Image)),
+    "recorder": (Subscription("robot_state", RobotState), Subscription("target", Target, text_ok=True),
+                 Subscription("spectrum", Spectrum), Subscription("camera_scene", Image)),
+}
+"""Every key each service subscribes to (``docs/faults.md`` has the same table)."""
+
+
+def _ext_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        arr = np.ascontiguousarray(obj)
+        return msgpack.ExtType(1, msgpack.packb([arr.dtype.str, list(arr.shape), arr.tobytes()]))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"cannot pack {type(obj).__name__}")
+
+
+def pack_raw(value: Any) -> bytes:
+    """msgpack bytes of any value (numpy arrays as the codec's array extension), no checks:
+    the way to build payloads the codec itself would refuse to encode."""
+    return msgpack.packb(value, default=_ext_default, use_bin_type=True)
+
+
+def _body(msg: Any) -> dict[str, Any]:
+    return {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+
+
+def _envelope(msg: Any, **changes: Any) -> dict[str, Any]:
+    cls = type(msg)
+    return {"_schema": cls.SCHEMA, "_v": cls.VERSION, **_body(msg), **changes}
+
+
+HOSTILE_VALUES: tuple[Any, ...] = (math.nan, math.inf, -math.inf, 1e308, -1e308, 2**64 - 1, -(2**63), -1, 0,
+                                   True, None, "", "x" * 5000, b"\x00" * 16, [], [math.nan] * 3, {"a": 1},
+                                   [1e308, -1e308, 0.0], list(range(50)))
+
+
+def junk_payloads(example: Any, rng: np.random.Generator, n: int, *, text_ok: bool = False) -> list[bytes]:
+    """``n`` malformed or hostile payloads around ``example``'s wire type (deterministic for the
+    generator): random bytes, truncated encodings, a field set to a hostile value (NaN, ±Inf,
+    huge, wrong type), unknown schema/version, a stamp far in the past or future, JSON text."""
+    good = codec.encode(example)
+    names = [f.name for f in dataclasses.fields(example)]
+    out: list[bytes] = []
+    for _ in range(n):
+        kind = int(rng.integers(0, 7 if text_ok else 6))
+        if kind == 0:
+            out.append(rng.bytes(int(rng.integers(0, 300))))
+        elif kind == 1:
+            out.append(good[: int(rng.integers(0, len(good)))])
+        elif kind == 2:
+            name = names[int(rng.integers(len(names)))]
+            out.append(pack_raw(_envelope(example, **{name: HOSTILE_VALUES[int(rng.integers(len(HOSTILE_VALUES)))]})))
+        elif kind == 3:
+            out.append(pack_raw({**_envelope(example), "_schema": "drs.Nope", "_v": int(rng.integers(-3, 9))}))
+        elif kind == 4 and "stamp_ns" in names:
+            jump = int(rng.choice([-(10**12), -(2 * NS_PER_S), -1, 10**12, 2**62]))
+            out.append(pack_raw(_envelope(example, stamp_ns=example.stamp_ns + jump)))
+        elif kind == 5:
+            out.append(pack_raw(rng.integers(-(2**31), 2**31, size=int(rng.integers(0, 6))).tolist()))
+        else:
+            text = codec.to_jsonable(example)
+            text[names[int(rng.integers(len(names)))]] = ["not", "valid"]
+            import json
+
+            out.append(json.dumps(text, default=str).encode()[: int(rng.integers(1, 400))])
+    return out
+
+
+def query_raw(bus: Any, key: str, payload: bytes, timeout_s: float = 5.0) -> bytes:
+    """Send raw ``payload`` bytes to the queryable ``key``; the reply's bytes (FaultError if
+    there is none: a queryable must answer even a malformed request)."""
+    if isinstance(bus, FakeBus):
+        return _fake_query_raw(bus, key, payload, timeout_s)
+    replies = bus.session.get(key, payload=payload, timeout=timeout_s)
+    for reply in replies:
+        if reply.ok is None:
+            raise FaultError(f"{key}: error reply {reply.err.payload.to_bytes()!r}")
+        return bytes(reply.ok.payload.to_bytes())
+    raise FaultError(f"{key}: no reply within {timeout_s} s to a malformed request")
+
+
+def _fake_query_raw(bus: FakeBus, key: str, payload: bytes, timeout_s: float) -> bytes:
+    box: list[bytes] = []
+    done = threading.Event()
+
+    def respond(data: bytes) -> None:
+        box.append(data)
+        done.set()
+
+    for pattern, inbox in bus.hub.queryables:
+        if key_matches(pattern, key):
+            inbox.put(IncomingQuery(key, payload, respond))
+            if not done.wait(timeout_s):
+                raise FaultError(f"{key}: no reply within {timeout_s} s to a malformed request")
+            return box[0]
+    raise FaultError(f"{key}: no queryable")
+
+
+def post_raw(bus: FakeBus, key: str, payload: bytes) -> IncomingQuery:
+    """Put a raw query into a FakeBus queryable without waiting (for services that answer from
+    the test's own thread); read the answer with :func:`answer_of`."""
+    holder: list[bytes] = []
+    query = IncomingQuery(key, payload, holder.append)
+    query.answer_box = holder  # type: ignore[attr-defined]
+    for pattern, inbox in bus.hub.queryables:
+        if key_matches(pattern, key):
+            inbox.put(query)
+            return query
+    raise FaultError(f"{key}: no queryable")
+
+
+def answer_of(query: IncomingQuery) -> bytes | None:
+    """The reply bytes of a query posted with :func:`post_raw` (None while unanswered)."""
+    box = query.answer_box  # type: ignore[attr-defined]
+    return box[0] if box else None
+
+
+def flood(bus: Bus, key: str, payloads: Iterable[bytes | Any], qos: QoS = QoS.DATA) -> int:
+    """Publish every payload on ``key`` as fast as the bus takes them; returns the count."""
+    n = 0
+    for p in payloads:
+        bus.publish(key, p, qos)
+        n += 1
+    return n
+
+
+# ----------------------------------------------------------------------------- streams
+
+
+class DelayingBus:
+    """A :class:`~common.bus.Bus` that publishes the ``delayed`` keys ``delay_s`` of wall time
+    late (everything else passes through): a stream whose messages arrive stale. Wrap a
+    service's bus with it in-process (``bootstrap(cfg, bus=DelayingBus(bus, ...))``).
+
+    At a real-time factor r, a wall delay d makes the messages d·r of robot time stale."""
+
+    def __init__(self, inner: Bus, delay_s: float, delayed: Sequence[str]) -> None:
+        self.inner = inner
+        self.delay_s = delay_s
+        self.delayed = tuple(delayed)
+        self._heap: list[tuple[float, int, str, bytes, QoS]] = []
+        self._n = 0
+        self._cv = threading.Condition()
+        self._stop = False
+        self.sent = 0
+        self._thread = threading.Thread(target=self._pump, name="delaying-bus", daemon=True)
+        self._thread.start()
+
+    def set_delay(self, delay_s: float) -> None:
+        """Change the delay of later publications."""
+        self.delay_s = delay_s
+
+    def publish(self, key: str, msg: Any, qos: QoS = QoS.DATA) -> None:
+        if self.delay_s <= 0 or not any(key_matches(p, key) for p in self.delayed):
+            self.inner.publish(key, msg, qos)
+            return
+        data = msg if isinstance(msg, bytes) else codec.encode(msg)
+        with self._cv:
+            self._n += 1
+            heapq.heappush(self._heap, (time.monotonic() + self.delay_s, self._n, key, data, qos))
+            self._cv.notify()
+
+    def _pump(self) -> None:
+        while True:
+            with self._cv:
+                while not self._stop and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    wait = self._heap[0][0] - time.monotonic() if self._heap else None
+                    self._cv.wait(wait)
+                if self._stop:
+                    return
+                _, _, key, data, qos = heapq.heappop(self._heap)
+            self.inner.publish(key, data, qos)
+            self.sent += 1
+
+    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
+        return self.inner.subscribe(key, capacity)
+
+    def queryable(self, key: str, capacity: int = 16) -> Inbox:
+        return self.inner.queryable(key, capacity)
+
+    def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Any:
+        return self.inner.query(key, request, timeout_s)
+
+    def declare_token(self, key: str) -> Any:
+        return self.inner.declare_token(key)
+
+    def watch_liveliness(self, key: str) -> LivelinessWatch:
+        return self.inner.watch_liveliness(key)
+
+    def close(self) -> None:
+        """Stop the delay thread (pending messages are dropped); the inner bus stays open."""
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        self._thread.join(timeout=5.0)
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+@dataclass
+class StateSample:
+    """What the fault measurements need from one RobotState (robot time)."""
+
+    stamp_ns: int
+    speed_m_s: float
+    tip_pos_m: tuple[float, float, float]
+    mode: str
+    faults: tuple[str, ...]
+    estop: bool
+    force_n: float
+    last_cmd_seq: int
+    commanding: bool  # robot_io executes a non-zero command
+
+
+def sample_of(st: RobotState) -> StateSample:
+    """Reduce a RobotState to a :class:`StateSample`."""
+    return StateSample(st.stamp_ns, float(np.linalg.norm(st.tip_vel_m_s)), tuple(st.tip_pos_m),  # type: ignore[arg-type]
+                       st.mode, tuple(st.faults), st.estop, st.ext_force_n, st.last_cmd_seq,
+                       bool(np.any(np.abs(st.cmd_vel_m_s) > 0)))
+
+
+class StateTrace:
+    """Every RobotState seen on ``inbox`` (call :meth:`pump` or :meth:`wait`), in robot time.
+
+    A robot clock that goes back (a reset) starts a new *epoch*: only the current epoch is kept
+    in :attr:`samples`, so measurements never mix two clocks."""
+
+    def __init__(self, inbox: Inbox) -> None:
+        self.inbox = inbox
+        self.samples: list[StateSample] = []
+        self.decoder = codec.DecodeCounter(log)
+        self.resets = 0
+        self._lock = threading.Lock()
+
+    def pump(self, wait_s: float = 0.0) -> int:
+        """Take what arrived (waiting up to ``wait_s`` for the first state); returns how many
+        states were added."""
+        first = self.inbox.recv(timeout_s=wait_s) if wait_s > 0 else None
+        n = 0
+        for rx in ([first] if first is not None else []) + self.inbox.drain():
+            st = self.decoder.decode(rx.key, rx.payload, RobotState)
+            if st is None:
+                continue
+            with self._lock:
+                if self.samples and st.stamp_ns < self.samples[-1].stamp_ns:
+                    self.samples = []
+                    self.resets += 1
+                self.samples.append(sample_of(st))
+            n += 1
+        return n
+
+    @property
+    def now_ns(self) -> int:
+        """The newest robot stamp seen (0 before any)."""
+        self.pump()
+        return self.samples[-1].stamp_ns if self.samples else 0
+
+    @property
+    def last(self) -> StateSample:
+        """The newest state (FaultError before any)."""
+        self.pump()
+        if not self.samples:
+            raise FaultError("no robot state received")
+        return self.samples[-1]
+
+    def wait(self, cond: Any, timeout_s: float, what: str) -> StateSample:
+        """Pump until ``cond(sample)`` holds for a new sample; that sample (FaultError on timeout)."""
+        deadline = time.monotonic() + timeout_s
+        seen = len(self.samples)
+        while time.monotonic() < deadline:
+            resets = self.resets
+            self.pump(wait_s=0.05)
+            if self.resets != resets:
+                seen = 0
+            for s in self.samples[min(seen, len(self.samples)):]:
+                if cond(s):
+                    return s
+            seen = len(self.samples)
+        raise FaultError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+    def wait_robot_time(self, stamp_ns: int, timeout_s: float) -> StateSample:
+        """Wait until the robot clock reaches ``stamp_ns``."""
+        return self.wait(lambda s: s.stamp_ns >= stamp_ns, timeout_s, f"robot time {stamp_ns / 1e9:.2f} s")
+
+    def between(self, t0_ns: int, t1_ns: int | None = None) -> list[StateSample]:
+        """States stamped in [t0, t1] (t1 None: to the end)."""
+        self.pump()
+        return [s for s in self.samples if s.stamp_ns >= t0_ns and (t1_ns is None or s.stamp_ns <= t1_ns)]
+
+    def last_command_ns(self, after_ns: int = 0) -> int | None:
+        """Robot time robot_io accepted its last twist after ``after_ns``: the first state that
+        shows the final ``last_cmd_seq`` (None if no twist was accepted after ``after_ns``)."""
+        states = self.between(after_ns)
+        if not states:
+            return None
+        final = states[-1].last_cmd_seq
+        prev = [s for s in self.samples if s.stamp_ns < after_ns]
+        if prev and prev[-1].last_cmd_seq == final and final >= 0:
+            return None
+        for s in states:
+            if s.last_cmd_seq == final:
+                return s.stamp_ns
+        return None
+
+    def last_motion_command_ns(self, after_ns: int = 0) -> int | None:
+        """Robot time of the last state after ``after_ns`` in which robot_io executed a non-zero
+        command (None if it never did)."""
+        moving = [s for s in self.between(after_ns) if s.commanding]
+        return moving[-1].stamp_ns if moving else None
+
+    def stopped_at_ns(self, after_ns: int) -> int | None:
+        """First robot time at or after ``after_ns`` from which the tip speed stays below
+        0.1 mm/s to the end of the trace (None if it is still moving)."""
+        states = self.between(after_ns)
+        t: int | None = None
+        for s in states:
+            moving = s.speed_m_s >= STOPPED_M_S
+            t = None if moving else (s.stamp_ns if t is None else t)
+        return t
+
+    def max_speed(self, t0_ns: int, t1_ns: int | None = None) -> float:
+        """Highest tip speed (m/s) in [t0, t1]."""
+        states = self.between(t0_ns, t1_ns)
+        return max((s.speed_m_s for s in states), default=0.0)
+
+    def displacement_m(self, t0_ns: int, t1_ns: int | None = None) -> float:
+        """Largest distance (m) of the tip from where it was at t0, over [t0, t1]."""
+        states = self.between(t0_ns, t1_ns)
+        if not states:
+            return 0.0
+        p0 = np.asarray(states[0].tip_pos_m)
+        return float(max(np.linalg.norm(np.asarray(s.tip_pos_m) - p0) for s in states))
+
+    def max_force_n(self, t0_ns: int, t1_ns: int | None = None) -> float:
+        """Highest measured contact force (N) in [t0, t1]."""
+        return max((s.force_n for s in self.between(t0_ns, t1_ns)), default=0.0)
+
+
+def ms(ns: int | None) -> float | None:
+    """Nanoseconds to milliseconds (None stays None)."""
+    return None if ns is None else ns / NS_PER_MS
+
+
+# ----------------------------------------------------------------------------- processes
+
+
+def service_pid(sup: Any, name: str) -> int:
+    """The pid of a program run by the supervisor (:class:`drs_scan.launch.Supervisor`)."""
+    out = sup.ctl("pid", name)
+    text = out.stdout.strip()
+    if not text.isdigit() or int(text) == 0:
+        raise FaultError(f"{name} is not running under the supervisor ({text or out.stderr.strip()!r})")
+    return int(text)
+
+
+def signal_service(sup: Any, name: str, sig: int) -> int:
+    """Send ``sig`` to a supervised service; returns its pid."""
+    pid = service_pid(sup, name)
+    log.info("fault: %s -> %s (pid %d)", signal.Signals(sig).name, name, pid)
+    os.kill(pid, sig)
+    return pid
+
+
+def program_state(sup: Any, name: str) -> tuple[str, int | None]:
+    """(supervisor state, pid or None) of one program, e.g. ('RUNNING', 1234)."""
+    line = sup.status().get(name, "")
+    parts = line.split()
+    state = parts[0] if parts else "UNKNOWN"
+    pid = None
+    if "pid" in parts:
+        raw = parts[parts.index("pid") + 1].rstrip(",")
+        pid = int(raw) if raw.isdigit() else None
+    return state, pid
+
+
+# ----------------------------------------------------------------------------- network
+
+
+@dataclass
+class NetNs:
+    """Two network namespaces joined by a veth pair (``scripts/netns.sh``): ``drs-robot``
+    (10.77.0.1) and ``drs-gpu`` (10.77.0.2). Needs root and ``ip netns``."""
+
+    script: Path = NETNS_SCRIPT
+    robot: str = "drs-robot"
+    gpu: str = "drs-gpu"
+    robot_ip: str = "10.77.0.1"
+    gpu_ip: str = "10.77.0.2"
+    events: list[tuple[float, str]] = field(default_factory=list)
+
+    @staticmethod
+    def unavailable_reason() -> str:
+        """Why namespaces cannot be used here ('' if they can)."""
+        if os.geteuid() != 0:
+            return "network namespaces need root (CI runs as root)"
+        try:
+            probe = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10)
+        except (FileNotFoundError, subprocess.TimeoutExpired) as exc:
+            return f"`ip netns` unavailable: {exc}"
+        if probe.returncode != 0:
+            return f"`ip netns` unavailable: {probe.stderr.strip()}"
+        try:
+            tc = subprocess.run(["tc", "-V"], capture_output=True, text=True, timeout=10)
+        except FileNotFoundError:
+            return "`tc` (iproute2) missing"
+        return "" if tc.returncode == 0 else "`tc` unavailable"
+
+    def _run(self, *args: str) -> None:
+        env = {**os.environ, "RATE": args[1]} if args[0] == "starve" and len(args) > 1 else None
+        proc = subprocess.run(["bash", str(self.script), args[0]], capture_output=True, text=True, timeout=30,
+                              env=env)
+        self.events.append((time.monotonic(), " ".join(args)))
+        if proc.returncode != 0:
+            raise FaultError(f"netns.sh {' '.join(args)} failed: {proc.stderr.strip()}")
+
+    def exists(self) -> bool:
+        """True if both namespaces exist."""
+        out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, timeout=10).stdout
+        names = {line.split()[0] for line in out.splitlines() if line.strip()}
+        return {self.robot, self.gpu} <= names
+
+    def up(self) -> None:
+        """Create the namespaces (tearing down a stale pair first)."""
+        if self.exists():
+            self.down()
+        self._run("up")
+
+    def down(self) -> None:
+        """Delete both namespaces (their processes lose the link)."""
+        self._run("down")
+
+    def cut(self) -> None:
+        """Take the link down, both ways."""
+        self._run("cut")
+
+    def restore(self) -> None:
+        """Bring the link back up."""
+        self._run("restore")
+
+    def starve(self, rate: str = "100kbit") -> None:
+        """Token-bucket filter on both ends (``tc tbf rate RATE``)."""
+        self._run("starve", rate)
+
+    def unstarve(self) -> None:
+        """Remove the filter."""
+        self._run("unstarve")
+
+    def exec_prefix(self, ns: str) -> list[str]:
+        """The command prefix that runs a program inside namespace ``ns``."""
+        return ["ip", "netns", "exec", ns]
+
+
+def iter_lines(path: Path) -> Iterator[str]:
+    """Lines of a text file ('' if it does not exist)."""
+    if path.exists():
+        yield from path.read_text(errors="replace").splitlines()
+
+
+UNHANDLED_MARKERS = ("Traceback (most recent call last)", "Exception in thread", "Fatal Python error")
+
+
+def unhandled_exceptions(log_dir: Path) -> dict[str, int]:
+    """Count tracebacks and thread deaths in each service log of a run directory (``*.log``)."""
+    out: dict[str, int] = {}
+    for path in sorted(Path(log_dir).glob("*.log")):
+        n = sum(1 for line in iter_lines(path) if any(m in line for m in UNHANDLED_MARKERS))
+        out[path.stem] = n
+    return out
+
+
+def write_untrained_models(models_dir: Path) -> Path:
+    """Freshly initialised perception networks (tip, light, height; default specs) saved as
+    checkpoints in ``models_dir``: the real perception pipeline loads and runs them (its outputs
+    mean nothing). For running perception where weights are not trained yet."""
+    from services.perception import checkpoint
+    from services.perception.config import ModelSpecs
+
+    specs = ModelSpecs()
+    models_dir = Path(models_dir)
+    models_dir.mkdir(parents=True, exist_ok=True)
+    for kind, spec in (("tip", specs.tip), ("light", specs.light), ("height", specs.height)):
+        checkpoint.save(checkpoint.path_for(models_dir, kind), kind, spec, checkpoint.build(kind, spec),
+                        meta={"untrained": True})
+    return models_dir
