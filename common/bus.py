@@ -293,7 +293,8 @@ class ZenohBus:
         replies = self.session.get(key, payload=codec.encode(request), timeout=timeout_s)
         for r in replies:
             if r.ok is None:
-                raise QueryError(f"{key}: error reply {r.err.payload.to_bytes()!r}")
+                detail = r.err.payload.to_bytes() if r.err is not None else b""
+                raise QueryError(f"{key}: error reply {detail!r}")
             try:
                 return codec.decode(r.ok.payload.to_bytes(), Reply)
             except DecodeError as exc:

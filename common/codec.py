@@ -18,7 +18,7 @@ import threading
 import typing
 from collections import Counter
 from functools import cache
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 import msgpack
 import numpy as np
@@ -84,7 +84,7 @@ def encode(msg: Any) -> bytes:
 
 
 @cache
-def _hints(cls: type) -> dict[str, Any]:
+def _hints(cls: Any) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
@@ -135,7 +135,7 @@ def _check(name: str, tp: Any, value: Any) -> Any:
 
 def from_fields(cls: type[T], body: dict[str, Any]) -> T:
     """Build ``cls`` from a field map, checking names and types (used by msgpack and JSON)."""
-    hints = _hints(cls)
+    hints = _hints(cast(Any, cls))
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = set(body) - set(fields)
     if unknown:

@@ -204,10 +204,10 @@ def tables(result: dict[str, Any]) -> str:
            "| sample | trials | success | P mean | L mean | P p90 | L p90 | speed mean | speed std |",
            "|---|---|---|---|---|---|---|---|---|"]
     for sample, b in result["samples"].items():
-        seed = SEED_TABLE_I.get(sample, (float("nan"),) * 6)
+        seed1 = SEED_TABLE_I.get(sample, (float("nan"),) * 6)
         te, sp = b["track_err_px"], b["speed_mm_s"]
-        ours = (te["tip"]["mean"], te["light"]["mean"], te["tip"]["p90"], te["light"]["p90"], sp["mean"], sp["std"])
-        cells = " | ".join(f"{_f(o)} / {_f(s)}" for o, s in zip(ours, seed, strict=True))
+        ours1 = (te["tip"]["mean"], te["light"]["mean"], te["tip"]["p90"], te["light"]["p90"], sp["mean"], sp["std"])
+        cells = " | ".join(f"{_f(o)} / {_f(s)}" for o, s in zip(ours1, seed1, strict=True))
         out.append(f"| {sample} | {b['trials']} | {_f(100 * b['success_rate'], 0)} % | {cells} |")
     out += ["", "## Approach — ours (seed: median 3.73 s, p90 5.13 s, end point < 1.29 px, height ≤ 1 mm)", "",
             "| sample | time median (s) | time p90 (s) | end point median / max (px) | height err median / max (mm) |",

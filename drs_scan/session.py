@@ -49,7 +49,9 @@ def load_session(path: str | Path, keys: Keys | None = None) -> Session:
 def decode_jpeg_rgb(data: bytes) -> np.ndarray:
     """JPEG bytes to an RGB array."""
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if bgr is None:
+        raise ValueError("recorded frame is not a decodable JPEG")
+    return np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
 
 
 @dataclass

@@ -75,7 +75,8 @@ def cmd_status(args: argparse.Namespace) -> int:
         print(json.dumps(snap, indent=2, default=str))
     else:
         print(f"run dir: {snap['run_dir']}  supervisor: {'running' if snap['supervisor'] else 'stopped'}")
-        for name, state in dict(snap["programs"]).items():  # type: ignore[arg-type]
+        programs: dict[str, str] = snap["programs"]  # type: ignore[assignment]
+        for name, state in programs.items():
             print(f"  {name:12s} {state}")
         print(f"alive on the bus: {', '.join(snap['alive']) or 'none'}")  # type: ignore[arg-type]
         print(f"robot: {snap['robot']}")
