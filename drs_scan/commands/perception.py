@@ -16,7 +16,6 @@ import argparse
 import json
 import logging
 import shlex
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -32,8 +31,9 @@ DEFAULT_MODELS = "models/perception"
 TEST_SAMPLES = ["lamb_liver"]
 
 
-def _child_subparsers(sub: argparse._SubParsersAction, name: str, help_text: str,
-                      dest: str) -> argparse._SubParsersAction:
+def _child_subparsers(
+    sub: argparse._SubParsersAction, name: str, help_text: str, dest: str
+) -> argparse._SubParsersAction:
     """The subparsers of top-level command ``name`` (created here, or reused if another module
     registered ``name`` first)."""
     parser = sub.choices.get(name)
@@ -46,8 +46,37 @@ def _child_subparsers(sub: argparse._SubParsersAction, name: str, help_text: str
     return parser.add_subparsers(dest=dest, required=True, metavar=dest.upper())
 
 
-def _command_line() -> str:
-    return "drs " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+_NOT_OPTIONS = {
+    "func",
+    "env",
+    "log_level",
+    "connect",
+    "command",
+    "dataset_command",
+    "train_task",
+    "perception_command",
+    "bench",
+    "task",
+}
+
+
+def _command_line(args: argparse.Namespace, *words: str) -> str:
+    """The command that reproduces this run: ``drs <words>`` with every option spelled out."""
+    parts = ["drs", *words]
+    for key in sorted(vars(args)):
+        value = getattr(args, key)
+        if key in _NOT_OPTIONS or value is None or value is False or value == []:
+            continue
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            parts.append(flag)
+        elif isinstance(value, list):
+            parts.extend(
+                [flag, *(str(v) for v in value)] if key != "spec" else [x for v in value for x in (flag, str(v))]
+            )
+        else:
+            parts.extend([flag, str(value)])
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -80,8 +109,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--width-mult", type=float, default=None)
         p.add_argument("--limit", type=int, default=0, help="use at most this many training frames")
         p.add_argument("--steps-per-epoch", type=int, default=0)
-        p.add_argument("--spec", action="append", default=[], metavar="FIELD=VALUE",
-                       help="override a field of the network spec (YAML value), e.g. input_hw=[96,128]")
+        p.add_argument(
+            "--spec",
+            action="append",
+            default=[],
+            metavar="FIELD=VALUE",
+            help="override a field of the network spec (YAML value), e.g. input_hw=[96,128]",
+        )
         p.set_defaults(func=cmd_train, task=task)
 
     pc = _child_subparsers(sub, "perception", "perception tools", "perception_command")
@@ -135,16 +169,30 @@ def cmd_train(args: argparse.Namespace) -> int:
     for task in tasks:
         d = TASK_DEFAULTS[task]
         cfg = TrainConfig(
-            data_dir=args.data, out_dir=args.out, seed=args.seed, device=args.device, num_threads=args.threads,
-            epochs=args.epochs or d["epochs"], batch_size=args.batch_size or d["batch_size"], lr=args.lr or d["lr"],
-            max_minutes=args.max_minutes or d["max_minutes"], profile=args.profile, width_mult=args.width_mult,
-            limit=args.limit, steps_per_epoch=args.steps_per_epoch, command=_command_line(), overrides=overrides)
+            data_dir=args.data,
+            out_dir=args.out,
+            seed=args.seed,
+            device=args.device,
+            num_threads=args.threads,
+            epochs=args.epochs or d["epochs"],
+            batch_size=args.batch_size or d["batch_size"],
+            lr=args.lr or d["lr"],
+            max_minutes=args.max_minutes or d["max_minutes"],
+            profile=args.profile,
+            width_mult=args.width_mult,
+            limit=args.limit,
+            steps_per_epoch=args.steps_per_epoch,
+            command=_command_line(args, "train", task),
+            overrides=overrides,
+        )
         report = train(task, cfg)
         path = Path(args.out) / f"train_{task}.json"
         path.write_text(json.dumps(report, indent=2, sort_keys=True, default=float) + "\n")
         last = report["history"][-1] if report["history"] else {}
-        print(f"{task}: {report['path']} ({report['size_bytes'] / 1e6:.2f} MB, {report['params']} params, "
-              f"{report['train_s']} s) best val {report['best_val_score']:.4f} last {last}")
+        print(
+            f"{task}: {report['path']} ({report['size_bytes'] / 1e6:.2f} MB, {report['params']} params, "
+            f"{report['train_s']} s) best val {report['best_val_score']:.4f} last {last}"
+        )
     return 0
 
 
@@ -161,10 +209,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
     cfg = PerceptionConfig(device=args.device, models_dir=args.models, num_threads=args.threads)
     pipe = Pipeline.from_config(cfg)
     t0 = time.monotonic()
-    metrics = evaluate(pipe, models_dir=args.models, data_dir=args.data, split=args.split,
-                       samples=args.samples, limit=args.limit, device=args.device)
-    result = {"command": _command_line(), "seed": args.seed, "models": args.models, "data": args.data,
-              "eval_s": round(time.monotonic() - t0, 1), **metrics, "targets_met": check_targets(metrics)}
+    metrics = evaluate(
+        pipe,
+        models_dir=args.models,
+        data_dir=args.data,
+        split=args.split,
+        samples=args.samples,
+        limit=args.limit,
+        device=args.device,
+    )
+    result = {
+        "command": _command_line(args, "perception", "eval"),
+        "seed": args.seed,
+        "models": args.models,
+        "data": args.data,
+        "eval_s": round(time.monotonic() - t0, 1),
+        **metrics,
+        "targets_met": check_targets(metrics),
+    }
     text = json.dumps(result, indent=2, sort_keys=True)
     print(text)
     if args.json:
@@ -194,8 +256,9 @@ def _bench_frames(data: str, n: int) -> tuple[list[np.ndarray], list[np.ndarray]
     return scenes, wrists, "synthetic"
 
 
-def _bench_device(device: str, args: argparse.Namespace, scenes: list[np.ndarray],
-                  wrists: list[np.ndarray]) -> dict[str, Any]:
+def _bench_device(
+    device: str, args: argparse.Namespace, scenes: list[np.ndarray], wrists: list[np.ndarray]
+) -> dict[str, Any]:
     """Latency of the full per-frame work (decode, networks, filters, publish) on ``device``."""
     from common.bus import FakeBus, Received
     from common.codec import encode
@@ -230,14 +293,21 @@ def _bench_device(device: str, args: argparse.Namespace, scenes: list[np.ndarray
     lat_ms = np.asarray(lat) * 1000.0
     stats = svc.stats()
     threaded = _bench_threaded(cfg, pipe, scenes, wrists, args.threaded_s)
-    return {"fps": float(len(lat) / np.sum(lat)), "latency_ms_p50": float(np.percentile(lat_ms, 50)),
-            "latency_ms_p95": float(np.percentile(lat_ms, 95)), "latency_ms_max": float(lat_ms.max()),
-            "frames": len(lat), "tip_detections": stats.get("tip_detections", 0),
-            "light_detections": stats.get("light_detections", 0), **threaded}
+    return {
+        "fps": float(len(lat) / np.sum(lat)),
+        "latency_ms_p50": float(np.percentile(lat_ms, 50)),
+        "latency_ms_p95": float(np.percentile(lat_ms, 95)),
+        "latency_ms_max": float(lat_ms.max()),
+        "frames": len(lat),
+        "tip_detections": stats.get("tip_detections", 0),
+        "light_detections": stats.get("light_detections", 0),
+        **threaded,
+    }
 
 
-def _bench_threaded(cfg: Any, pipe: Any, scenes: list[np.ndarray], wrists: list[np.ndarray],
-                    seconds: float) -> dict[str, Any]:
+def _bench_threaded(
+    cfg: Any, pipe: Any, scenes: list[np.ndarray], wrists: list[np.ndarray], seconds: float
+) -> dict[str, Any]:
     """The threaded service fed at 30 Hz (wall-paced, stamps 33.3 ms apart): share of frames the
     networks processed (the rest were published as predictions)."""
     from common.bus import FakeBus
@@ -257,19 +327,26 @@ def _bench_threaded(cfg: Any, pipe: Any, scenes: list[np.ndarray], wrists: list[
         rate = WallRate(30.0)
         for i in range(n):
             stamp = (i + 1) * 33_333_333
-            bus.publish(keys.camera_scene, Image.from_array(scenes[i % len(scenes)], stamp_ns=stamp, seq=i,
-                                                            camera="scene"))
-            bus.publish(keys.camera_wrist, Image.from_array(wrists[i % len(wrists)], stamp_ns=stamp, seq=i,
-                                                            camera="wrist"))
+            bus.publish(
+                keys.camera_scene, Image.from_array(scenes[i % len(scenes)], stamp_ns=stamp, seq=i, camera="scene")
+            )
+            bus.publish(
+                keys.camera_wrist, Image.from_array(wrists[i % len(wrists)], stamp_ns=stamp, seq=i, camera="wrist")
+            )
             rate.sleep()
         deadline = time.monotonic() + 2.0
         while (svc.scene_slot.ready() or svc.wrist_slot.ready()) and time.monotonic() < deadline:
             rate.sleep()
     st = svc.stats()
     measured, predicted = st.get("features_measured", 0), st.get("features_predicted", 0)
-    return {"threaded_input_hz": 30.0, "threaded_frames": n, "threaded_outputs": len(outputs.drain()),
-            "threaded_measured": measured, "threaded_predicted": predicted,
-            "threaded_measured_fraction": measured / max(1, n)}
+    return {
+        "threaded_input_hz": 30.0,
+        "threaded_frames": n,
+        "threaded_outputs": len(outputs.drain()),
+        "threaded_measured": measured,
+        "threaded_predicted": predicted,
+        "threaded_measured_fraction": measured / max(1, n),
+    }
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -280,8 +357,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     set_threads(args.threads)
     scenes, wrists, source = _bench_frames(args.data, args.frames)
-    result: dict[str, Any] = {"bench": "perception", "frames_from": source, "torch_threads": torch.get_num_threads(),
-                              "command": _command_line()}
+    result: dict[str, Any] = {
+        "bench": "perception",
+        "frames_from": source,
+        "torch_threads": torch.get_num_threads(),
+        "command": _command_line(args, "bench", "perception"),
+    }
     result.update({f"cpu_{k}": v for k, v in _bench_device("cpu", args, scenes, wrists).items()})
     if torch.cuda.is_available():
         result.update({f"cuda_{k}": v for k, v in _bench_device("cuda", args, scenes, wrists).items()})
@@ -303,9 +384,18 @@ def cmd_generate(args: argparse.Namespace) -> int:
         counts = gen.run(args.out, plan)
     finally:
         gen.close()
-    write_meta(args.out, {"generator": "drs dataset generate", "command": _command_line(), "seed": args.seed,
-                          "samples": plan["samples"], "counts": counts, "twin": gen.describe(),
-                          "generate_s": round(time.monotonic() - t0, 1)})
+    write_meta(
+        args.out,
+        {
+            "generator": "drs dataset generate",
+            "command": _command_line(args, "dataset", "generate"),
+            "seed": args.seed,
+            "samples": plan["samples"],
+            "counts": counts,
+            "twin": gen.describe(),
+            "generate_s": round(time.monotonic() - t0, 1),
+        },
+    )
     print(f"drs: data set in {args.out}: {counts} ({time.monotonic() - t0:.0f} s)")
     return 0
 
@@ -315,8 +405,9 @@ class TwinDataGenerator:
 
     Scene frames: for each frame the twin is randomised (lighting, texture, camera jitter), a
     sample is chosen, and the tip is placed straight down at a random point over it, from 4 mm
-    pressed in to 60 mm above the surface (half the frames within 8 mm of contact). Labels: tip
-    point and box, light mask.
+    pressed in to 50 mm above the surface (half the frames within 6 mm of contact). Labels: tip
+    point (projected probe-tip centre) and box (visible tip end), light mask (segmentation
+    render of the light decal, occlusion included).
 
     Wrist frames follow the seed's protocol: episodes of vertical sweeps, probe straight down,
     from 10 mm pressed in to 40 mm above the contact plane (half the heights within ±5 mm),
@@ -341,11 +432,15 @@ class TwinDataGenerator:
 
     def describe(self) -> dict[str, Any]:
         """Settings worth recording in meta.json."""
-        return {"class": type(self.twin).__name__, "samples": list(self.twin.sample_ids),
-                "spectra": self.spectro is not None}
+        return {
+            "class": type(self.twin).__name__,
+            "samples": list(self.twin.sample_ids),
+            "spectra": self.spectro is not None,
+        }
 
-    def plan(self, test_samples: list[str], n_scene: int, n_wrist: int, val_fraction: float,
-             test_fraction: float) -> dict[str, Any]:
+    def plan(
+        self, test_samples: list[str], n_scene: int, n_wrist: int, val_fraction: float, test_fraction: float
+    ) -> dict[str, Any]:
         """How many frames of each split, on which samples."""
         from common.errors import ConfigError
 
@@ -357,9 +452,11 @@ class TwinDataGenerator:
         n_test_s, n_test_w = int(round(n_scene * test_fraction)), int(round(n_wrist * test_fraction))
         n_val_s = int(round((n_scene - n_test_s) * val_fraction))
         n_val_w = int(round((n_wrist - n_test_w) * val_fraction))
-        return {"samples": {"train": train_ids, "val": train_ids, "test": list(test_samples)},
-                "scene": {"train": n_scene - n_test_s - n_val_s, "val": n_val_s, "test": n_test_s},
-                "wrist": {"train": n_wrist - n_test_w - n_val_w, "val": n_val_w, "test": n_test_w}}
+        return {
+            "samples": {"train": train_ids, "val": train_ids, "test": list(test_samples)},
+            "scene": {"train": n_scene - n_test_s - n_val_s, "val": n_val_s, "test": n_test_s},
+            "wrist": {"train": n_wrist - n_test_w - n_val_w, "val": n_val_w, "test": n_test_w},
+        }
 
     def run(self, out: str, plan: dict[str, Any]) -> dict[str, Any]:
         """Render every split; returns the frame counts."""
@@ -371,43 +468,63 @@ class TwinDataGenerator:
 
     # -------------------------------------------------------------- scene
 
-    def _random_xy(self, sample: str, margin_m: float = 0.012) -> tuple[float, float]:
-        cx, cy, half = self._sample_square(sample)
-        lim = half - margin_m
+    def _random_xy(self, sample: str, margin_m: float = 0.008) -> tuple[float, float]:
+        g = self.twin.samples[sample]
+        lim = g.half_size_m - margin_m
+        cx, cy = g.centre_xy_m
         return cx + float(self.rng.uniform(-lim, lim)), cy + float(self.rng.uniform(-lim, lim))
 
-    def _sample_square(self, sample: str) -> tuple[float, float, float]:
-        cfg = self.twin.cfg
-        sc = cfg.samples[sample]
-        return (cfg.platform_centre_m[0] + sc.offset_xy_m[0], cfg.platform_centre_m[1] + sc.offset_xy_m[1],
-                sc.size_m / 2)
+    def _platform_xy(self) -> tuple[float, float]:
+        """A point anywhere over the four samples and the platform between them."""
+        cs = np.array([g.centre_xy_m for g in self.twin.samples.values()])
+        half = max(g.half_size_m for g in self.twin.samples.values())
+        lo, hi = cs.min(axis=0) - half, cs.max(axis=0) + half
+        return float(self.rng.uniform(lo[0], hi[0])), float(self.rng.uniform(lo[1], hi[1]))
 
-    def _place(self, sample: str, x: float, y: float, height_mm: float) -> None:
-        self.twin.set_sample(sample)
+    def _place(self, x: float, y: float, height_mm: float) -> None:
         z = self.twin.surface_z_m(x, y) + height_mm / 1000.0
         self.twin.place_tip(np.array([x, y, z]))
 
+    def _labels(self) -> tuple[np.ndarray, Any]:
+        """(light mask, tip box) from one segmentation render when the twin offers it."""
+        labels = getattr(self.twin, "scene_labels", None)
+        if labels is not None:
+            lab = labels()
+            return lab.light_mask, lab.tip_box_px
+        return self.twin.scene_light_mask(), self.twin.tip_box_px()
+
     def scene_split(self, out: str, split: str, samples: list[str], n: int) -> int:
-        """Render ``n`` scene frames of ``samples`` into ``out/scene/<split>``."""
+        """Render ``n`` scene frames of ``samples`` into ``out/scene/<split>`` (training splits:
+        15 % of the frames anywhere over the platform)."""
         from tqdm import tqdm
 
         from services.perception.dataset import SceneWriter
 
         writer = SceneWriter(out, split)
+        shape = (480, 640)
         for i in tqdm(range(n), desc=f"scene {split}"):
-            sample = samples[i % len(samples)]
             self.twin.randomize(self.rng)
             near = self.rng.random() < 0.5
-            h = float(self.rng.uniform(-4.0, 8.0) if near else self.rng.uniform(8.0, 60.0))
-            self._place(sample, *self._random_xy(sample), h)
+            h = float(self.rng.uniform(-4.0, 6.0) if near else self.rng.uniform(6.0, 50.0))
+            anywhere = split != "test" and self.rng.random() < 0.15
+            xy = self._platform_xy() if anywhere else self._random_xy(samples[i % len(samples)])
+            self._place(*xy, h)
             rgb = self.twin.cameras["scene"].grab()
+            shape = rgb.shape[:2]
             truth = self.twin.truth()
-            box = self.twin.tip_box_px()
+            mask, box = self._labels()
             tip = np.asarray(truth.tip_px, float)
-            visible = bool(0 <= tip[0] < rgb.shape[1] and 0 <= tip[1] < rgb.shape[0])
-            writer.add(rgb, tip_px=tip, tip_box_px=np.asarray(box, float), tip_visible=visible,
-                       mask=self.twin.scene_light_mask(), sample=sample)
-        return writer.close(rgb.shape[:2] if n else (480, 640))
+            visible = box is not None and bool(0 <= tip[0] < rgb.shape[1] and 0 <= tip[1] < rgb.shape[0])
+            box_arr = np.asarray(box if box is not None else (np.nan,) * 4, float)
+            writer.add(
+                rgb,
+                tip_px=tip,
+                tip_box_px=box_arr,
+                tip_visible=visible,
+                mask=mask,
+                sample=truth.sample_id or "platform",
+            )
+        return writer.close(shape)
 
     # -------------------------------------------------------------- wrist
 
@@ -429,20 +546,21 @@ class TwinDataGenerator:
             hs = np.where(self.rng.random(k) < 0.5, self.rng.uniform(-5.0, 5.0, k), self.rng.uniform(-10.0, 40.0, k))
             hs = np.sort(hs) if ep % 2 == 0 else np.sort(hs)[::-1]  # upward and downward sweeps
             for h in hs:
-                self._place(sample, x, y, float(h))
+                self._place(x, y, float(h))
                 grey = self.twin.cameras["wrist"].grab()
                 truth = self.twin.truth()
                 images.append(grey if grey.ndim == 2 else grey[..., 0])
                 heights.append(truth.contact_height_mm)
                 names.append(sample)
                 if self.spectro is not None:
-                    spectra.append(self.spectro.spectrum(sample, truth, (x, y), self._sample_square(sample)))
+                    spectra.append(self.spectro.spectrum(truth, self.twin.surface_xy_m()))
                 bar.update(1)
             ep += 1
         bar.close()
         wl = self.spectro.wavelength_nm if self.spectro is not None else None
-        ws = WristSet(np.stack(images), np.asarray(heights), np.asarray(names),
-                      np.stack(spectra) if spectra else None, wl)
+        ws = WristSet(
+            np.stack(images), np.asarray(heights), np.asarray(names), np.stack(spectra) if spectra else None, wl
+        )
         save_wrist(out, split, ws)
         return len(images)
 
@@ -464,10 +582,9 @@ class _SpectraModel:
             self.white = self.sim.read_counts()
         self.wavelength_nm = np.asarray(self.proc.process(self.white, self.dark, self.white).wavelength_nm)
 
-    def spectrum(self, sample: str, truth: Any, xy_m: tuple[float, float],
-                 square: tuple[float, float, float]) -> np.ndarray:
-        """``mu_drs`` at the truth contact state (surface point relative to the sample centre)."""
-        xy_mm = ((xy_m[0] - square[0]) * 1000.0, (xy_m[1] - square[1]) * 1000.0)
-        self.sim.set_contact(sample, float(truth.contact_height_mm), float(truth.contact_force_n), xy_mm)
+    def spectrum(self, truth: Any, surface_xy_m: tuple[float, float]) -> np.ndarray:
+        """``mu_drs`` at the truth contact state (``surface_xy_m``: tip in the sample's frame)."""
+        xy_mm = (surface_xy_m[0] * 1000.0, surface_xy_m[1] * 1000.0)
+        self.sim.set_contact(truth.sample_id, float(truth.contact_height_mm), float(truth.contact_force_n), xy_mm)
         raw = self.sim.read_counts()
         return np.asarray(self.proc.process(raw, self.dark, self.white).mu_drs, np.float32).reshape(-1)

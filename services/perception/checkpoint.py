@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -52,12 +53,15 @@ def path_for(models_dir: str | Path, kind: str) -> Path:
     return Path(models_dir) / f"{kind}.pt"
 
 
-def save(path: str | Path, kind: str, spec: Any, model: nn.Module, meta: dict[str, Any] | None = None,
-         *, half: bool = True) -> None:
+def save(
+    path: str | Path, kind: str, spec: Any, model: nn.Module, meta: dict[str, Any] | None = None, *, half: bool = True
+) -> None:
     """Write a checkpoint on CPU; ``half`` stores floating-point tensors as float16 (half the
     size; :func:`load` casts them back into the float32 network)."""
-    state = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu())
-             for k, v in model.state_dict().items()}
+    state = {
+        k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu())
+        for k, v in model.state_dict().items()
+    }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     torch.save({"kind": kind, "spec": dataclasses.asdict(spec), "state_dict": state, "meta": meta or {}}, path)
 
@@ -69,7 +73,7 @@ def load(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Any, dict[st
         raise ConfigError(f"model checkpoint {p} does not exist (train it with `drs train`)")
     try:
         ckpt = torch.load(p, map_location=device, weights_only=True)
-    except (RuntimeError, OSError, ValueError) as exc:
+    except (RuntimeError, OSError, ValueError, pickle.UnpicklingError) as exc:
         raise ConfigError(f"{p}: not a readable checkpoint: {exc}") from exc
     kind = ckpt.get("kind")
     if kind not in SPEC_TYPES:

@@ -26,11 +26,12 @@ class TipSpec:
 
 @dataclass
 class LightSpec:
-    """UNet/ResNet-34 light segmenter on a full-resolution crop of ``crop_hw`` placed with its
-    centre at the tip plus ``crop_offset_px`` (u, v)."""
+    """UNet/ResNet-34 light segmenter on a full-resolution crop of ``crop_hw``, centred on the
+    light track's estimate when there is one, else at the tip plus ``crop_offset_px`` (u, v;
+    set from the training data so that the crop covers the light at every height)."""
 
     width_mult: float = 0.125
-    crop_hw: list[int] = field(default_factory=lambda: [96, 96])
+    crop_hw: list[int] = field(default_factory=lambda: [128, 96])
     crop_offset_px: list[float] = field(default_factory=lambda: [0.0, 0.0])
 
 

@@ -36,12 +36,16 @@ log = logging.getLogger(__name__)
 def _stats(prefix: str, err: np.ndarray) -> dict[str, float]:
     if err.size == 0:
         return {f"{prefix}_median": float("nan"), f"{prefix}_p90": float("nan"), f"{prefix}_mean": float("nan")}
-    return {f"{prefix}_median": float(np.median(err)), f"{prefix}_p90": float(np.percentile(err, 90)),
-            f"{prefix}_mean": float(np.mean(err))}
+    return {
+        f"{prefix}_median": float(np.median(err)),
+        f"{prefix}_p90": float(np.percentile(err, 90)),
+        f"{prefix}_mean": float(np.mean(err)),
+    }
 
 
-def evaluate_scene(pipe: Pipeline, data_dir: str | Path, split: str, samples: list[str] | None,
-                   limit: int = 0) -> dict[str, Any]:
+def evaluate_scene(
+    pipe: Pipeline, data_dir: str | Path, split: str, samples: list[str] | None, limit: int = 0
+) -> dict[str, Any]:
     """Tip and light metrics over the scene frames of ``split`` (and ``samples``)."""
     scene = load_scene(data_dir, split)
     idx = scene.select(samples)
@@ -64,22 +68,36 @@ def evaluate_scene(pipe: Pipeline, data_dir: str | Path, split: str, samples: li
                 light_misses += 1
             else:
                 light_err.append(float(np.hypot(*(np.asarray(res.light_px) - scene.light_px[i]))))
-    return {"scene_frames": int(len(idx)), "tip_misses": misses, "light_misses": light_misses,
-            **_stats("tip_err_px", np.asarray(tip_err)), **_stats("light_centre_err_px", np.asarray(light_err)),
-            "light_dice": float(np.mean(dices)) if dices else float("nan"),
-            "light_jaccard": float(np.mean(jacs)) if jacs else float("nan")}
+    return {
+        "scene_frames": int(len(idx)),
+        "tip_misses": misses,
+        "light_misses": light_misses,
+        **_stats("tip_err_px", np.asarray(tip_err)),
+        **_stats("light_centre_err_px", np.asarray(light_err)),
+        "light_dice": float(np.mean(dices)) if dices else float("nan"),
+        "light_jaccard": float(np.mean(jacs)) if jacs else float("nan"),
+    }
 
 
-def evaluate_wrist(pipe: Pipeline, models_dir: str | Path, data_dir: str | Path, split: str,
-                   samples: list[str] | None, device: str = "cpu") -> dict[str, Any]:
+def evaluate_wrist(
+    pipe: Pipeline,
+    models_dir: str | Path,
+    data_dir: str | Path,
+    split: str,
+    samples: list[str] | None,
+    device: str = "cpu",
+) -> dict[str, Any]:
     """Height metrics of the image regressor and of the spectral baseline (if trained)."""
     ws = load_wrist(data_dir, split)
     idx = ws.select(samples)
     pred = np.asarray([pipe.wrist(ws.images[i]) for i in tqdm(idx, desc=f"eval wrist {split}", leave=False)])
     m = height_metrics(pred, ws.height_mm[idx])
-    out: dict[str, Any] = {"wrist_frames": int(len(idx)), "height_mae_mm": m["mae_mm_near"],
-                           "height_mae_mm_full": m["mae_mm"],
-                           "height_err_mm_p90_near": _near_p90(pred, ws.height_mm[idx])}
+    out: dict[str, Any] = {
+        "wrist_frames": int(len(idx)),
+        "height_mae_mm": m["mae_mm_near"],
+        "height_mae_mm_full": m["mae_mm"],
+        "height_err_mm_p90_near": _near_p90(pred, ws.height_mm[idx]),
+    }
     spath = checkpoint.path_for(models_dir, "spectral")
     if ws.spectra is not None and ws.wavelength_nm is not None and spath.exists():
         base = SpectralBaseline.load(spath, device)
@@ -96,8 +114,16 @@ def _near_p90(pred: np.ndarray, truth: np.ndarray, band_mm: float = 5.0) -> floa
     return float(np.percentile(np.abs(pred - truth)[near], 90)) if near.any() else float("nan")
 
 
-def evaluate(pipe: Pipeline, *, models_dir: str | Path, data_dir: str | Path, split: str = "test",
-             samples: list[str] | None = None, limit: int = 0, device: str = "cpu") -> dict[str, Any]:
+def evaluate(
+    pipe: Pipeline,
+    *,
+    models_dir: str | Path,
+    data_dir: str | Path,
+    split: str = "test",
+    samples: list[str] | None = None,
+    limit: int = 0,
+    device: str = "cpu",
+) -> dict[str, Any]:
     """All metrics on ``split`` of ``data_dir`` (default: the held-out test samples)."""
     meta = read_meta(data_dir)
     result: dict[str, Any] = {"split": split, "samples": samples or meta.get("samples", {}).get(split, "all")}

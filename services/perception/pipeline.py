@@ -208,14 +208,12 @@ class Pipeline:
 
     @torch.inference_mode()
     def segment_light(
-        self, rgb: np.ndarray, centre_uv: tuple[float, float]
+        self, rgb: np.ndarray, crop_centre_uv: tuple[float, float]
     ) -> tuple[tuple[float, float] | None, float, np.ndarray, tuple[int, int]]:
-        """Light UNet on the crop centred at ``centre_uv`` + the spec's offset: (centre (u, v) or
-        None, area px, crop mask, crop origin)."""
-        spec = self.nets.light_spec
-        size = (spec.crop_hw[0], spec.crop_hw[1])
-        c = (centre_uv[0] + spec.crop_offset_px[0], centre_uv[1] + spec.crop_offset_px[1])
-        x0, y0 = crop_origin(c, size, rgb.shape[:2])
+        """Light UNet on the crop centred at ``crop_centre_uv``: (light centre (u, v) or None,
+        area px, crop mask, crop origin)."""
+        size = (self.nets.light_spec.crop_hw[0], self.nets.light_spec.crop_hw[1])
+        x0, y0 = crop_origin(crop_centre_uv, size, rgb.shape[:2])
         logits = self.nets.light(to_tensor(take_crop(rgb, (x0, y0), size), self.device))
         prob = torch.sigmoid(logits)[0, 0].float().cpu().numpy()
         centre, area, mask = largest_blob(prob, self.light_threshold, self.light_open_px, self.light_min_area_px)
@@ -223,28 +221,29 @@ class Pipeline:
             centre = (centre[0] + x0, centre[1] + y0)
         return centre, area, mask, (x0, y0)
 
+    def light_crop_centre(
+        self, tip_px: tuple[float, float] | None, hint_light_px: tuple[float, float] | None
+    ) -> tuple[float, float] | None:
+        """Where to put the light crop: on the light track's estimate if there is one, else at
+        the tip plus the spec's offset; None when neither is known."""
+        if hint_light_px is not None:
+            return hint_light_px
+        if tip_px is None:
+            return None
+        off = self.nets.light_spec.crop_offset_px
+        return tip_px[0] + off[0], tip_px[1] + off[1]
+
     def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None) -> SceneResult:
-        """Tip and light centre of one RGB frame. Without a tip, the light crop is placed at
-        ``hint_light_px`` (the last light estimate) or the light is not searched."""
+        """Tip and light centre of one RGB frame (``hint_light_px``: the light track's current
+        estimate, used to centre the light crop)."""
         conf, point, box = self.detect_tip(rgb)
         found = conf >= self.tip_conf_threshold
-        anchor = (
-            point
-            if found
-            else (
-                (
-                    hint_light_px[0] - self.nets.light_spec.crop_offset_px[0],
-                    hint_light_px[1] - self.nets.light_spec.crop_offset_px[1],
-                )
-                if hint_light_px is not None
-                else None
-            )
-        )
         result = SceneResult(conf, point if found else None, box if found else None, None, 0.0)
-        if anchor is None:
+        centre = self.light_crop_centre(result.tip_px, hint_light_px)
+        if centre is None:
             return result
-        centre, area, mask, origin = self.segment_light(rgb, anchor)
-        result.light_px, result.light_area_px, result.light_mask, result.crop_xy = centre, area, mask, origin
+        light, area, mask, origin = self.segment_light(rgb, centre)
+        result.light_px, result.light_area_px, result.light_mask, result.crop_xy = light, area, mask, origin
         return result
 
     @torch.inference_mode()

@@ -105,14 +105,16 @@ def fit(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             step += 1
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+        if not losses:
+            break
         model.eval()
         score, metrics = validate(model)
         entry = {
             "epoch": epoch + 1,
-            "loss": float(np.mean(losses)) if losses else float("nan"),
+            "loss": float(np.mean(losses)),
             "val_score": score,
             **metrics,
             "elapsed_s": round(time.monotonic() - t0, 1),
@@ -181,52 +183,58 @@ def _load_images(scene: SceneSet, idx: np.ndarray, desc: str) -> list[np.ndarray
 
 @dataclass
 class Rois:
-    """Regions of interest cut from full frames: images (N, R, R, 3), masks (N, R, R), the
-    tip point (N, 2) and box (N, 4) in ROI pixels."""
+    """Regions of interest cut from full frames: images (N, H, W, 3), masks (N, H, W), and in
+    ROI pixels the tip point (N, 2), its box (N, 4) and the light centre (N, 2)."""
 
     images: np.ndarray
     masks: np.ndarray
     points: np.ndarray
     boxes: np.ndarray
+    light: np.ndarray
 
 
 def cut_rois(
-    images: list[np.ndarray], scene: SceneSet, idx: np.ndarray, size: int, offset: tuple[float, float] = (0.0, 0.0)
+    images: list[np.ndarray],
+    scene: SceneSet,
+    idx: np.ndarray,
+    size_hw: tuple[int, int],
+    offset: tuple[float, float] = (0.0, 0.0),
 ) -> Rois:
-    """Square ``size`` ROIs centred at the tip + ``offset`` (zero-padded at the frame edges)."""
-    out_i, out_m, pts, boxes = [], [], [], []
+    """``size_hw`` ROIs centred at the tip + ``offset`` (u, v) (zero-padded at the frame edges)."""
+    out_i, out_m, pts, boxes, light = [], [], [], [], []
+    h, w = size_hw
     for img, i in zip(images, idx, strict=True):
         tip = scene.tip_px[i]
-        c = (tip[0] + offset[0], tip[1] + offset[1])
-        x0, y0 = int(round(c[0] - size / 2)), int(round(c[1] - size / 2))
-        out_i.append(_crop_any(img, x0, y0, size))
-        out_m.append(_crop_any(scene.masks[i], x0, y0, size))
+        x0, y0 = int(round(tip[0] + offset[0] - w / 2)), int(round(tip[1] + offset[1] - h / 2))
+        out_i.append(_crop_any(img, x0, y0, size_hw))
+        out_m.append(_crop_any(scene.masks[i], x0, y0, size_hw))
         pts.append(tip - (x0, y0))
         boxes.append(scene.tip_box_px[i] - (x0, y0, x0, y0))
-    return Rois(np.stack(out_i), np.stack(out_m), np.asarray(pts, np.float32), np.asarray(boxes, np.float32))
+        light.append(scene.light_px[i] - (x0, y0))
+    return Rois(np.stack(out_i), np.stack(out_m), *(np.asarray(a, np.float32) for a in (pts, boxes, light)))
 
 
-def _crop_any(img: np.ndarray, x0: int, y0: int, size: int) -> np.ndarray:
-    out = np.zeros((size, size) + img.shape[2:], img.dtype)
+def _crop_any(img: np.ndarray, x0: int, y0: int, size_hw: tuple[int, int]) -> np.ndarray:
+    hh, ww = size_hw
+    out = np.zeros((hh, ww) + img.shape[2:], img.dtype)
     h, w = img.shape[:2]
-    sx0, sy0, sx1, sy1 = max(0, x0), max(0, y0), min(w, x0 + size), min(h, y0 + size)
+    sx0, sy0, sx1, sy1 = max(0, x0), max(0, y0), min(w, x0 + ww), min(h, y0 + hh)
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = img[sy0:sy1, sx0:sx1]
     return out
 
 
 def sub_crops(
-    rois: Rois, sel: np.ndarray, crop: tuple[int, int], offsets: np.ndarray, flip: np.ndarray
+    rois: Rois, sel: np.ndarray, crop: tuple[int, int], centres: np.ndarray, flip: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Crops of size ``crop`` (h, w) from the ROI centres moved by ``offsets`` (N, 2), flipped
-    left-right where ``flip``; returns images, masks, points, boxes in crop pixels."""
-    r = rois.images.shape[1]
+    """Crops of size ``crop`` (h, w) centred at ``centres`` (N, 2, ROI pixels; kept inside the
+    ROI), flipped left-right where ``flip``; returns images, masks, points, boxes in crop pixels."""
+    rh, rw = rois.images.shape[1:3]
     h, w = crop
     imgs, masks, pts, boxes = [], [], [], []
     for k, i in enumerate(sel):
-        x0 = int(round((r - w) / 2 + offsets[k, 0]))
-        y0 = int(round((r - h) / 2 + offsets[k, 1]))
-        x0, y0 = min(max(0, x0), r - w), min(max(0, y0), r - h)
+        x0 = min(max(0, int(round(centres[k, 0] - w / 2))), rw - w)
+        y0 = min(max(0, int(round(centres[k, 1] - h / 2))), rh - h)
         im = rois.images[i, y0 : y0 + h, x0 : x0 + w]
         m = rois.masks[i, y0 : y0 + h, x0 : x0 + w]
         p = rois.points[i] - (x0, y0)
@@ -240,6 +248,11 @@ def sub_crops(
         pts.append(p)
         boxes.append(b)
     return np.stack(imgs), np.stack(masks), np.asarray(pts, np.float32), np.asarray(boxes, np.float32)
+
+
+def _around(anchor: np.ndarray, jitter_px: float, rng: np.random.Generator) -> np.ndarray:
+    """``anchor`` (N, 2) moved by uniform jitter in ±``jitter_px``."""
+    return anchor + rng.uniform(-jitter_px, jitter_px, anchor.shape)
 
 
 def _median_err(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -332,27 +345,27 @@ def _shift(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
 
 
 def train_tip_fine(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any]]:
-    """Fine detector on full-resolution ``spec.fine_crop_px`` squares around the jittered tip."""
+    """Fine detector on full-resolution ``spec.fine_crop_px`` squares around the jittered tip
+    (the coarse stage's error is a few pixels; ``tip_jitter_px`` covers it with a margin)."""
     size = spec.fine_crop_px
     jit = cfg.tip_jitter_px
     roi = int(size + 2 * math.ceil(jit) + 2)
 
     def prepare(split: str) -> Rois:
         scene, idx = _scene_split(cfg, split)
-        return cut_rois(_load_images(scene, idx, split), scene, idx, roi)
+        return cut_rois(_load_images(scene, idx, split), scene, idx, (roi, roi))
 
     tr, va = prepare("train"), prepare("val")
-    vrng = np.random.default_rng(cfg.seed + 1)
-    voff = vrng.uniform(-jit, jit, (len(va.images), 2))
-    xv, _, pv, _ = sub_crops(va, np.arange(len(va.images)), (size, size), voff, np.zeros(len(voff), bool))
+    vcent = _around(va.points, jit, np.random.default_rng(cfg.seed + 1))
+    xv, _, pv, _ = sub_crops(va, np.arange(len(va.images)), (size, size), vcent, np.zeros(len(vcent), bool))
     xv_t = to_batch(xv, cfg.device)
     model = checkpoint.build("tip_fine", spec).to(cfg.device)
     steps = _steps(cfg, len(tr.images))
 
     def batches(rng: np.random.Generator) -> Iterator[tuple]:
         for sel in _epoch_index(rng, len(tr.images), cfg.batch_size, steps):
-            off = rng.uniform(-jit, jit, (len(sel), 2))
-            imgs, _, pts, boxes = sub_crops(tr, sel, (size, size), off, rng.random(len(sel)) < 0.5)
+            cent = _around(tr.points[sel], jit, rng)
+            imgs, _, pts, boxes = sub_crops(tr, sel, (size, size), cent, rng.random(len(sel)) < 0.5)
             boxes = np.clip(boxes, 0, size)
             present = np.ones(len(sel), np.float32)
             yield (
@@ -373,14 +386,21 @@ def train_tip_fine(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str
     return model, fit(model, loss_fn, batches, validate, cfg, "tip_fine", steps)
 
 
-def light_offset(scene: SceneSet, idx: np.ndarray) -> tuple[float, float]:
-    """Median offset (u, v) from the tip to the centre of the light area (for the crop placement)."""
-    d = scene.light_px[idx] - scene.tip_px[idx]
-    ok = np.all(np.isfinite(d), axis=1)
-    if not ok.any():
+def light_offset(scene: SceneSet, idx: np.ndarray, quantile: float = 1.0) -> tuple[float, float]:
+    """Offset (u, v) from the tip to the middle of the region the light areas cover (between
+    the ``quantile`` and 100 − ``quantile`` percentiles of the mask extents): where to centre
+    the light crop when only the tip is known."""
+    lo, hi = [], []
+    for i in idx:
+        vs, us = np.nonzero(scene.masks[i])
+        if us.size:
+            lo.append((us.min() - scene.tip_px[i, 0], vs.min() - scene.tip_px[i, 1]))
+            hi.append((us.max() - scene.tip_px[i, 0], vs.max() - scene.tip_px[i, 1]))
+    if not lo:
         return 0.0, 0.0
-    med = np.median(d[ok], axis=0)
-    return float(np.round(med[0])), float(np.round(med[1]))
+    a = np.percentile(np.asarray(lo), quantile, axis=0)
+    b = np.percentile(np.asarray(hi), 100 - quantile, axis=0)
+    return float(np.round((a[0] + b[0]) / 2)), float(np.round((a[1] + b[1]) / 2))
 
 
 def dice_jaccard(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -394,27 +414,38 @@ def dice_jaccard(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 
 def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str, Any]]:
-    """UNet on full-resolution ``spec.crop_hw`` crops around the jittered tip (BCE loss)."""
+    """UNet on full-resolution ``spec.crop_hw`` crops (BCE loss). Half the crops are placed as
+    the pipeline does with only the tip known (tip + ``crop_offset_px``, jittered by the tip's
+    error), half centred on the light (as when the light track gives the crop centre)."""
     h, w = spec.crop_hw
     jit = cfg.light_jitter_px
     scene_tr, idx_tr = _scene_split(cfg, "train")
     spec.crop_offset_px = list(light_offset(scene_tr, idx_tr))
     log.info("light crop offset from the tip: %s px", spec.crop_offset_px)
-    roi = int(max(h, w) + 2 * math.ceil(jit) + 2)
-    off = tuple(spec.crop_offset_px)
-    tr = cut_rois(_load_images(scene_tr, idx_tr, "train"), scene_tr, idx_tr, roi, off)  # type: ignore[arg-type]
+    off = (spec.crop_offset_px[0], spec.crop_offset_px[1])
+    roi = (int(2 * h), int(2 * w))
+    tr = cut_rois(_load_images(scene_tr, idx_tr, "train"), scene_tr, idx_tr, roi, off)
     scene_va, idx_va = _scene_split(cfg, "val")
-    va = cut_rois(_load_images(scene_va, idx_va, "val"), scene_va, idx_va, roi, off)  # type: ignore[arg-type]
-    voff = np.random.default_rng(cfg.seed + 1).uniform(-jit, jit, (len(va.images), 2))
-    xv, mv, _, _ = sub_crops(va, np.arange(len(va.images)), (h, w), voff, np.zeros(len(voff), bool))
+    va = cut_rois(_load_images(scene_va, idx_va, "val"), scene_va, idx_va, roi, off)
+    anchor = np.array([roi[1] / 2, roi[0] / 2], np.float32)
+
+    def centres(rois: Rois, sel: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        tip_anchored = np.broadcast_to(anchor, (len(sel), 2))
+        light = np.where(np.isfinite(rois.light[sel]), rois.light[sel], tip_anchored)
+        pick = (rng.random(len(sel)) < 0.5)[:, None]
+        return _around(np.where(pick, tip_anchored, light), jit, rng)
+
+    vsel = np.arange(len(va.images))
+    xv, mv, _, _ = sub_crops(
+        va, vsel, (h, w), centres(va, vsel, np.random.default_rng(cfg.seed + 1)), np.zeros(len(vsel), bool)
+    )
     xv_t = to_batch(xv, cfg.device)
     model = checkpoint.build("light", spec).to(cfg.device)
     steps = _steps(cfg, len(tr.images))
 
     def batches(rng: np.random.Generator) -> Iterator[tuple]:
         for sel in _epoch_index(rng, len(tr.images), cfg.batch_size, steps):
-            o = rng.uniform(-jit, jit, (len(sel), 2))
-            imgs, masks, _, _ = sub_crops(tr, sel, (h, w), o, rng.random(len(sel)) < 0.5)
+            imgs, masks, _, _ = sub_crops(tr, sel, (h, w), centres(tr, sel, rng), rng.random(len(sel)) < 0.5)
             yield photometric(to_batch(imgs, cfg.device), rng), torch.from_numpy(masks.astype(np.float32))
 
     def loss_fn(m: nn.Module, b: tuple) -> torch.Tensor:

@@ -212,17 +212,20 @@ def detector_loss(
     present: torch.Tensor,
     stride: int,
     *,
-    obj_pos_weight: float = 10.0,
+    obj_pos_weight: float = 1.0,
     point_weight: float = 5.0,
     box_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Objectness BCE over all cells + L1 on the point offset and log box distances of the
-    positive cells. Returns the total and its parts (for logging)."""
+    """Objectness BCE (mean over negative cells + ``obj_pos_weight`` × mean over positive cells)
+    + L1 on the point offset and log box distances of the positive cells. Returns the total
+    and its parts (for logging)."""
     obj_t, pos, off_t, ltrb_t = build_targets(points.cpu(), boxes.cpu(), present.cpu(), out.shape[-2:], stride)
     obj_t, pos, off_t, ltrb_t = (t.to(out.device) for t in (obj_t, pos, off_t, ltrb_t))
-    l_obj = F.binary_cross_entropy_with_logits(
-        out[:, 0], obj_t, pos_weight=torch.tensor(obj_pos_weight, device=out.device)
-    )
+    bce = F.binary_cross_entropy_with_logits(out[:, 0], obj_t, reduction="none")
+    neg = ~pos
+    l_obj = bce[neg].mean() if neg.any() else bce.sum() * 0.0
+    if pos.any():  # positives and negatives weighted as classes, not by count (3 vs ~1000 cells)
+        l_obj = l_obj + obj_pos_weight * bce[pos].mean()
     if pos.any():
         off_p = torch.sigmoid(out[:, 1:3]) * 2.0 - 0.5
         mask2 = pos.unsqueeze(1).expand_as(off_p)

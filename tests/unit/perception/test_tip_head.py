@@ -46,8 +46,8 @@ def test_absent_tip_has_no_positive_cell() -> None:
 def test_detector_loss_falls_when_fitting_one_batch() -> None:
     torch.manual_seed(0)
     net = TipDetector(width_mult=0.125, depth_mult=0.33, head_stride=4)
-    x = torch.rand(4, 3, 64, 64)
-    pts = torch.tensor([[20.0, 30.0], [40.0, 12.0], [33.0, 50.0], [10.0, 10.0]])
+    x = torch.rand(4, 3, 32, 32)
+    pts = torch.tensor([[20.0, 30.0], [10.0, 12.0], [23.0, 5.0], [10.0, 10.0]])
     boxes = torch.cat([pts - 5, pts + 5], dim=1)
     opt = torch.optim.Adam(net.parameters(), 5e-3)
     losses = []

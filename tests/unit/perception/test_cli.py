@@ -1,0 +1,48 @@
+"""``drs train``, ``drs perception eval`` and ``drs bench perception`` end to end on a tiny
+synthetic data set (a couple of steps each: this checks the wiring, not the accuracy)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from drs_scan.cli import main
+from services.perception.evaluation import TARGETS
+from services.perception.synthetic import write_synthetic
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    data, models = root / "data", root / "models"
+    write_synthetic(data, n_scene=6, n_wrist=24, seed=2)
+    common = ["--data", str(data), "--out", str(models), "--epochs", "1", "--steps-per-epoch", "2",
+              "--batch-size", "4"]
+    for task, spec in [("tip", "input_hw=[48,64]"), ("tip_fine", "fine_crop_px=32"), ("light", "crop_hw=[64,64]"),
+                       ("height", "input_hw=[32,32]"), ("spectral", "n_bins=32")]:
+        assert main(["train", task, *common, "--spec", spec]) == 0
+        assert (models / f"{task}.pt").exists() and (models / f"train_{task}.json").exists()
+    return data, models
+
+
+def test_eval_writes_every_metric(trained, tmp_path) -> None:
+    data, models = trained
+    out = tmp_path / "eval.json"
+    assert main(["perception", "eval", "--data", str(data), "--models", str(models), "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    for key in [*TARGETS, "height_mae_mm_full", "height_mae_mm_spectral", "tip_err_px_p90", "light_jaccard"]:
+        assert key in res
+    assert res["scene_frames"] == 6 and res["wrist_frames"] == 24
+    assert set(res["targets_met"]) == set(TARGETS)
+    assert res["command"].startswith("drs perception eval")
+
+
+def test_bench_reports_cpu_latency_and_rate(trained, tmp_path) -> None:
+    data, models = trained
+    out = tmp_path / "bench.json"
+    assert main(["bench", "perception", "--models", str(models), "--data", str(data), "--frames", "10",
+                 "--threaded-s", "0.3", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["cpu_fps"] > 0 and res["cpu_latency_ms_p95"] >= res["cpu_latency_ms_p50"] > 0
+    assert res["cpu_threaded_frames"] == 9

@@ -1,0 +1,114 @@
+"""The torch pipeline's geometry: coarse → fine tip, light crop placement, coordinates back in
+the full frame, the light hint, the height scale; with stand-in networks of known output."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from services.perception.config import HeightSpec, LightSpec, TipSpec
+from services.perception.pipeline import Networks, Pipeline
+
+
+def head_for(x: float, y: float, stride: int, h: int, w: int) -> torch.Tensor:
+    out = torch.full((1, 7, h // stride, w // stride), -10.0)
+    cx, cy = int(x / stride), int(y / stride)
+    out[0, 0, cy, cx] = 10.0
+    out[0, 1, cy, cx] = torch.logit(torch.tensor((x / stride - cx + 0.5) / 2))
+    out[0, 2, cy, cx] = torch.logit(torch.tensor((y / stride - cy + 0.5) / 2))
+    out[0, 3:7, cy, cx] = 0.0
+    return out
+
+
+class FixedTip(nn.Module):
+    """A 'detector' that always sees the tip at (x, y) of its input (None: sees nothing)."""
+
+    def __init__(self, xy: tuple[float, float] | None, stride: int = 4) -> None:
+        super().__init__()
+        self.xy, self.stride = xy, stride
+        self.inputs: list[tuple[int, int]] = []
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        h, w = img.shape[-2:]
+        self.inputs.append((h, w))
+        if self.xy is None:
+            return torch.full((1, 7, h // self.stride, w // self.stride), -10.0)
+        return head_for(*self.xy, self.stride, h, w)
+
+
+class FixedDisc(nn.Module):
+    """A 'segmenter' that sees a disc of radius 6 at (x, y) of its input crop."""
+
+    def __init__(self, xy: tuple[float, float]) -> None:
+        super().__init__()
+        self.xy = xy
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        h, w = img.shape[-2:]
+        yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        inside = (xx - self.xy[0]) ** 2 + (yy - self.xy[1]) ** 2 <= 36
+        return torch.where(inside, 10.0, -10.0)[None, None].float()
+
+
+class Constant(nn.Module):
+    def __init__(self, y: float) -> None:
+        super().__init__()
+        self.y = y
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return torch.full((img.shape[0],), self.y)
+
+
+def make(coarse_xy, fine_xy=(30.25, 20.5), disc_xy=(40.0, 70.0), refine=True) -> tuple[Pipeline, Networks]:
+    tip_spec = TipSpec(input_hw=[120, 160], refine=refine, fine_crop_px=64)
+    light_spec = LightSpec(crop_hw=[128, 96], crop_offset_px=[0.0, 40.0])
+    nets = Networks(FixedTip(coarse_xy), tip_spec, FixedDisc(disc_xy), light_spec, Constant(0.25),
+                    HeightSpec(scale_mm=10.0, offset_mm=-1.0), FixedTip(fine_xy) if refine else None)
+    return Pipeline(nets), nets
+
+
+def frame() -> np.ndarray:
+    return np.zeros((480, 640, 3), np.uint8)
+
+
+def test_coarse_point_is_scaled_to_the_full_frame_without_refinement() -> None:
+    pipe, nets = make((50.5, 30.25), refine=False)
+    res = pipe.scene(frame())
+    assert res.tip_px == pytest.approx((202.0, 121.0), abs=1e-3)
+    assert nets.tip.inputs == [(120, 160)]  # the detector saw the downscaled frame
+
+
+def test_fine_stage_sets_the_point_in_its_full_resolution_crop() -> None:
+    pipe, nets = make((50.0, 30.0))
+    res = pipe.scene(frame())
+    # coarse point (200, 120) → 64 px crop from (168, 88); fine point (30.25, 20.5) in it
+    assert res.tip_px == pytest.approx((198.25, 108.5), abs=1e-3)
+    assert nets.tip_fine.inputs == [(64, 64)]
+
+
+def test_light_crop_sits_below_the_tip_and_the_centre_comes_back_in_frame_pixels() -> None:
+    pipe, _ = make((50.0, 30.0), refine=False)
+    res = pipe.scene(frame())
+    # tip (200, 120) + offset (0, 40) = crop centre (200, 160): 96×128 crop from (152, 96)
+    assert res.crop_xy == (152, 96)
+    assert res.light_px == pytest.approx((192.0, 166.0), abs=1e-6)
+    full = res.full_mask(480, 640)
+    assert full[166, 192] and full.sum() == res.light_area_px
+
+
+def test_light_hint_moves_the_crop_and_no_tip_no_hint_means_no_light() -> None:
+    pipe, _ = make((50.0, 30.0), refine=False)
+    res = pipe.scene(frame(), hint_light_px=(400.0, 300.0))
+    assert res.crop_xy == (352, 236)
+    blind, _ = make(None)
+    res = blind.scene(frame())
+    assert res.tip_px is None and res.light_px is None and res.tip_conf < 0.5
+    res = blind.scene(frame(), hint_light_px=(400.0, 300.0))
+    assert res.tip_px is None and res.light_px == pytest.approx((392.0, 306.0))
+
+
+def test_height_uses_the_spec_scale_and_offset() -> None:
+    pipe, _ = make((50.0, 30.0))
+    assert pipe.wrist(np.zeros((120, 160), np.uint8)) == pytest.approx(0.25 * 10.0 - 1.0)

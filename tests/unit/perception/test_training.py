@@ -1,0 +1,66 @@
+"""The training loop on a tiny synthetic set: a few steps, the loss falls, checkpoints load."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from services.perception import checkpoint
+from services.perception.synthetic import write_synthetic
+from services.perception.training import TrainConfig, dice_jaccard, height_metrics, light_offset, train
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("syn")
+    write_synthetic(root, n_scene=10, n_wrist=48, seed=1)
+    return root
+
+
+SMALL = {"tip": {"input_hw": [48, 64]}, "light": {"crop_hw": [64, 64]}, "height": {"input_hw": [32, 32]}}
+
+
+def _cfg(tiny, out, task="", **kw) -> TrainConfig:
+    args = dict(data_dir=str(tiny), out_dir=str(out), epochs=3, batch_size=8, lr=3e-3, max_minutes=2.0,
+                steps_per_epoch=8, seed=0, overrides=SMALL.get(task, {}))
+    args.update(kw)
+    return TrainConfig(**args)
+
+
+@pytest.mark.parametrize("task", ["tip", "light", "height"])
+def test_loss_falls_over_a_few_steps(task, tiny, tmp_path) -> None:
+    report = train(task, _cfg(tiny, tmp_path, task))
+    losses = [h["loss"] for h in report["history"]]
+    assert len(losses) == 3
+    assert losses[-1] < 0.95 * losses[0]
+    net, spec, meta = checkpoint.load(report["path"])
+    assert meta["best_val_score"] == report["best_val_score"]
+    json.dumps(report, default=float)  # the report is JSON-able
+
+
+def test_spectral_baseline_trains_and_stores_its_normalisation(tiny, tmp_path) -> None:
+    report = train("spectral", _cfg(tiny, tmp_path, epochs=2))
+    _, spec, meta = checkpoint.load(report["path"])
+    assert len(meta["norm"]["mean"]) == spec.n_bins
+
+
+def test_light_crop_offset_covers_the_light_extent(tiny) -> None:
+    from services.perception.dataset import load_scene
+
+    s = load_scene(tiny, "train")
+    du, dv = light_offset(s, np.arange(len(s)))
+    assert 0 <= dv <= 12  # synthetic light sits 0-10 px below the tip
+    assert abs(du) <= 3
+
+
+def test_metrics_helpers() -> None:
+    a = np.zeros((4, 4), bool)
+    a[:2] = True
+    b = np.zeros((4, 4), bool)
+    b[1:3] = True
+    assert dice_jaccard(a, b) == (0.5, 1 / 3)
+    assert dice_jaccard(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == (1.0, 1.0)
+    m = height_metrics(np.array([0.1, 10.0, -4.0]), np.array([0.0, 12.0, -4.5]))
+    assert m["mae_mm_near"] == pytest.approx(0.3) and m["mae_mm"] == pytest.approx((0.1 + 2 + 0.5) / 3)
