@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,16 @@ pytestmark = pytest.mark.integration
 KEYS = Keys()
 MS = 1_000_000
 ROOT = Path(__file__).resolve().parents[2]
+
+
+def wait_for_once(cond, timeout_s: float = 0.2) -> bool:
+    """``cond`` polled for a short while (no failure): a building block for retrying actions."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
 
 
 def _publish_frames_until(bus, inbox, cls, pred, what: str, start_k: int = 1):
@@ -60,8 +71,11 @@ def test_service_over_zenoh_with_fake_estimator(zenoh_pair) -> None:
         assert f.stamp_ns % (33 * MS) == 0  # the stamp of a source frame
         h = _publish_frames_until(b, heights, Height, lambda m: m.valid, "valid height", start_k=1000)
         assert h.height_mm == pytest.approx(3.0, abs=0.2)
-        b.publish(KEYS.camera_scene, b"\x01garbage", QoS.IMAGE)
-        wait_for(lambda: svc.stats()["rejected"] >= 1, 10, what="garbage counted")
+        def garbage_counted() -> bool:
+            b.publish(KEYS.camera_scene, b"\x01garbage", QoS.IMAGE)  # express, may be dropped: resend
+            return wait_for_once(lambda: svc.stats()["rejected"] >= 1)
+
+        wait_for(garbage_counted, 10, what="garbage counted")
 
 
 @pytest.fixture
