@@ -230,6 +230,34 @@ def _fake_query_raw(bus: FakeBus, key: str, payload: bytes, timeout_s: float) ->
     raise FaultError(f"{key}: no queryable")
 
 
+def send_junk(bus: Any, keys: Keys, service: str, count: int, seed: int = 0, *, queries: bool = True,
+              query_timeout_s: float = 5.0) -> dict[str, Any]:
+    """Send ``count`` junk payloads (:func:`junk_payloads`) to every key ``service`` subscribes
+    to; queryables get raw malformed requests and must answer each. Returns
+    ``{"sent": {key: n}, "answered": {key: n}, "unanswered": [key, ...]}``."""
+    rng = np.random.default_rng(seed)
+    examples = example_messages()
+    report: dict[str, Any] = {"sent": {}, "answered": {}, "unanswered": []}
+    for sub in SUBSCRIPTIONS[service]:
+        key = sub.resolve(keys)
+        junk = junk_payloads(examples[sub.msg_type], rng, count, text_ok=sub.text_ok)
+        if not sub.is_query:
+            report["sent"][key] = flood(bus, key, junk)
+            continue
+        if not queries:
+            continue
+        answered = 0
+        for payload in junk[: max(1, count // 10)]:  # queries wait for their answer: fewer of them
+            try:
+                query_raw(bus, key, payload, query_timeout_s)
+                answered += 1
+            except FaultError as exc:
+                log.warning("%s", exc)
+                report["unanswered"].append(key)
+        report["sent"][key] = report["answered"][key] = answered
+    return report
+
+
 def post_raw(bus: FakeBus, key: str, payload: bytes) -> IncomingQuery:
     """Put a raw query into a FakeBus queryable without waiting (for services that answer from
     the test's own thread); read the answer with :func:`answer_of`."""
@@ -469,6 +497,46 @@ class StateTrace:
     def max_force_n(self, t0_ns: int, t1_ns: int | None = None) -> float:
         """Highest measured contact force (N) in [t0, t1]."""
         return max((s.force_n for s in self.between(t0_ns, t1_ns)), default=0.0)
+
+
+class TwistStreamer:
+    """A servo stand-in: streams one tip velocity on ``keys.twist`` every ``period_s`` of robot
+    time (stamped with the newest robot state), in a thread, until :meth:`stop`. Declares servo's
+    liveliness token unless told not to."""
+
+    def __init__(self, bus: Bus, keys: Keys, velocity_m_s: Sequence[float], period_s: float = 0.02,
+                 *, declare_token: bool = True) -> None:
+        self.bus, self.keys = bus, keys
+        self.velocity = [float(v) for v in velocity_m_s]
+        self.period_ns = int(period_s * NS_PER_S)
+        self.states = bus.subscribe(keys.robot_state, capacity=256)
+        self.token = bus.declare_token(keys.alive("servo")) if declare_token else None
+        self.seq = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="twist-streamer", daemon=True)
+
+    def start(self) -> TwistStreamer:
+        """Start streaming."""
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        next_ns: int | None = None
+        while not self._stop.is_set():
+            rx = self.states.recv(timeout_s=0.1)
+            items = ([rx] if rx is not None else []) + self.states.drain()
+            if not items:
+                continue
+            stamp = max(codec.decode(i.payload, RobotState).stamp_ns for i in items)
+            if next_ns is None or stamp >= next_ns or stamp < next_ns - 10 * self.period_ns:
+                self.bus.publish(self.keys.twist, Twist(stamp, self.seq, self.velocity, "servo"), QoS.CONTROL)
+                self.seq += 1
+                next_ns = stamp + self.period_ns
+
+    def stop(self) -> None:
+        """Stop streaming (robot_io's watchdog then stops the arm)."""
+        self._stop.set()
+        self._thread.join(timeout=5.0)
 
 
 def ms(ns: int | None) -> float | None:
