@@ -84,8 +84,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     ds = _child_subparsers(sub, "dataset", "data sets from the digital twin", "dataset_command")
     p = ds.add_parser("generate", help="scene and wrist data sets for perception, labelled from the twin")
     p.add_argument("--out", default=DEFAULT_DATA)
-    p.add_argument("--n-scene", type=int, default=1200, help="scene frames in all (all splits)")
-    p.add_argument("--n-wrist", type=int, default=4000, help="wrist frames in all (all splits)")
+    p.add_argument("--n-scene", type=int, default=2500, help="scene frames in all (all splits)")
+    p.add_argument("--n-wrist", type=int, default=10000, help="wrist frames in all (all splits)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--test-samples", nargs="+", default=TEST_SAMPLES, help="held-out samples (test split)")
     p.add_argument("--val-fraction", type=float, default=0.15)
@@ -474,12 +474,16 @@ class TwinDataGenerator:
         cx, cy = g.centre_xy_m
         return cx + float(self.rng.uniform(-lim, lim)), cy + float(self.rng.uniform(-lim, lim))
 
-    def _platform_xy(self) -> tuple[float, float]:
-        """A point anywhere over the four samples and the platform between them."""
+    def _platform_xy(self, allowed: list[str]) -> tuple[float, float]:
+        """A point anywhere over the samples and the platform between them, but not over a
+        sample outside ``allowed`` (held-out samples never reach the training splits)."""
         cs = np.array([g.centre_xy_m for g in self.twin.samples.values()])
         half = max(g.half_size_m for g in self.twin.samples.values())
         lo, hi = cs.min(axis=0) - half, cs.max(axis=0) + half
-        return float(self.rng.uniform(lo[0], hi[0])), float(self.rng.uniform(lo[1], hi[1]))
+        while True:
+            x, y = float(self.rng.uniform(lo[0], hi[0])), float(self.rng.uniform(lo[1], hi[1]))
+            if self.twin.sample_at(x, y) in ("", *allowed):
+                return x, y
 
     def _place(self, x: float, y: float, height_mm: float) -> None:
         z = self.twin.surface_z_m(x, y) + height_mm / 1000.0
@@ -507,7 +511,7 @@ class TwinDataGenerator:
             near = self.rng.random() < 0.5
             h = float(self.rng.uniform(-4.0, 6.0) if near else self.rng.uniform(6.0, 50.0))
             anywhere = split != "test" and self.rng.random() < 0.15
-            xy = self._platform_xy() if anywhere else self._random_xy(samples[i % len(samples)])
+            xy = self._platform_xy(samples) if anywhere else self._random_xy(samples[i % len(samples)])
             self._place(*xy, h)
             rgb = self.twin.cameras["scene"].grab()
             shape = rgb.shape[:2]

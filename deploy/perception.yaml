@@ -1,0 +1,28 @@
+# perception service configuration (defaults of services/perception/config.py: PerceptionConfig;
+# a unit test checks they agree). Units are in the field names; times are robot time.
+# Override any field: drs-perception --set device=cuda --set kalman.gate_sigma=0
+#
+# The networks' own settings (input sizes, widths, crop placement) travel inside their
+# checkpoints in models_dir; see docs/perception.md.
+device: cpu                 # cpu or cuda (cuda:0, ...)
+num_threads: 2              # torch CPU threads (the service is pinned to 2 cores)
+models_dir: models/perception
+publish_hz: 30.0            # predictions for skipped frames are not published closer than 0.9/publish_hz
+lost_timeout_s: 0.3         # a feature with no accepted detection for this long is published invalid
+tip_conf_threshold: 0.5     # tip detector objectness needed for a detection
+light_threshold: 0.5        # light UNet probability threshold
+light_min_area_px: 12.0     # smaller largest component: no light detection
+light_open_px: 3            # morphological opening kernel (px, elliptical)
+scene_width: 640            # scene frames of any other size are rejected (counted)
+scene_height: 480
+stats_period_s: 10.0        # robot-time period of the stats log line
+kalman:
+  accel_px_s2: 400.0        # white-noise acceleration (process noise) of the tip and light tracks
+  meas_sigma_tip_px: 0.8
+  meas_sigma_light_px: 0.8
+  accel_mm_s2: 50.0         # of the height track
+  meas_sigma_height_mm: 0.05
+  init_vel_sigma_px_s: 50.0
+  init_vel_sigma_mm_s: 10.0
+  gate_sigma: 6.0           # Mahalanobis gate (0: off)
+  reinit_after: 3           # rejections in a row that restart a track at the new measurement
