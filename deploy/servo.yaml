@@ -71,12 +71,15 @@ stages:
   dwell_s: 0.3
   settle_filter_s: 0.1
   approach_timeout_s: 30.0
+  scan_gain_scale: 1.0
+  scan_along_gain: 1.0
   scan_lead_soft_px: 6.0
   scan_lead_max_px: 15.0
   scan_abort_err_px: 60.0
   scan_speed_kp: 0.5
   scan_speed_ki_per_s: 0.5
   scan_speed_filter_s: 0.3
+  scan_speed_3d: true
   scan_speed_warmup_s: 0.5
   scan_rate_min_scale: 0.3
   scan_rate_max_scale: 3.0

@@ -35,7 +35,7 @@ import numpy as np
 
 from common.bus import Inbox
 from common.clock import NS_PER_S
-from common.schemas import Features, Height, ServoStatus, SimTruth, Stage, Target
+from common.schemas import Features, Height, RobotState, ServoStatus, SimTruth, Stage, Target
 
 from .client import ClientError, SystemClient
 from .metrics import TrialResult, TrialSeries, score_trial, summarise
@@ -99,6 +99,33 @@ class StatusSeries:
 
 
 @dataclass
+class RobotSeries:
+    """What robot_io reported during a trial (robot time in s from the target's acceptance):
+    its mode, whether its command watchdog had tripped (no fresh twist for 100 ms: servo or the
+    bus fell behind) and the commanded tip speed (mm/s)."""
+
+    t_s: np.ndarray
+    mode: list[str]
+    watchdog: np.ndarray
+    cmd_speed_mm_s: np.ndarray
+
+    @classmethod
+    def from_states(cls, states: list[RobotState], t0_ns: int) -> RobotSeries:
+        """From the RobotState messages stamped at or after ``t0_ns``."""
+        states = sorted((r for r in states if r.stamp_ns >= t0_ns), key=lambda r: r.stamp_ns)
+        return cls(np.array([(r.stamp_ns - t0_ns) / NS_PER_S for r in states], float), [r.mode for r in states],
+                   np.array(["watchdog" in r.faults for r in states], bool),
+                   np.array([np.linalg.norm(r.cmd_vel_m_s) * 1e3 for r in states], float))
+
+    def watchdog_s(self, until_s: float) -> float:
+        """Robot time (s) with the watchdog tripped before ``until_s``."""
+        if len(self.t_s) < 2:
+            return 0.0
+        dt = np.diff(self.t_s, append=self.t_s[-1])
+        return float(dt[self.watchdog & (self.t_s < until_s)].sum())
+
+
+@dataclass
 class TrialRecord:
     """Everything about one trial: its plan, the line in pixels, the scores and the raw series."""
 
@@ -115,6 +142,13 @@ class TrialRecord:
     force_n: np.ndarray
     """Contact force on the probe (truth) at each series sample."""
     status: StatusSeries
+    robot: RobotSeries
+
+    def active_until_s(self) -> float:
+        """End of approach + scan (the start of the retract), s from the acceptance."""
+        stage = np.asarray(self.status.stage)
+        later = np.flatnonzero(np.isin(stage, (Stage.RETRACT, *TERMINAL)))
+        return float(self.status.t_s[later[0]]) if later.size else float("inf")
 
     def row(self) -> dict[str, Any]:
         """A JSON-able summary line of the trial."""
@@ -141,6 +175,7 @@ class TrialRecord:
             "min_height_mm": f(float(np.min(self.series.contact_height_mm))) if len(self.series.t_s) else None,
             "max_force_n": f(float(np.max(self.force_n))) if self.force_n.size else None,
             "duration_s": f(float(self.series.t_s[-1])) if len(self.series.t_s) else None,
+            "watchdog_s": round(self.robot.watchdog_s(self.active_until_s()), 3),
         }
 
 
@@ -235,6 +270,7 @@ class TrialRunner:
         self.status = client.bus.subscribe(keys.servo_status, capacity=8192)
         self.features = client.bus.subscribe(keys.features, capacity=64)
         self.height = client.bus.subscribe(keys.height, capacity=64)
+        self.states = client.bus.subscribe(keys.robot_state, capacity=8192)
 
     def _decode_all(self, inbox: Inbox, cls: type, wait_s: float = 0.0) -> list[Any]:
         """Every message waiting in ``inbox`` (after waiting up to ``wait_s`` wall for the first)."""
@@ -267,30 +303,36 @@ class TrialRunner:
         self._wait_perception(int(placed["time_ns"]))
         self.truth.drain()
         self.status.drain()
+        self.states.drain()
         target = Target([float(x) for x in start_px], [float(x) for x in end_px], self.cfg.speed_mm_s,
                         plan.line_id, plan.sample_id)
         c.bus.publish(c.keys.target, target)
-        statuses, truth, final = self._follow(plan.line_id)
+        statuses, truth, states, final = self._follow(plan.line_id)
         truth += self._truth_until(final.stamp_ns)
+        states += self._decode_all(self.states, RobotState)
         mine = [s for s in statuses if s.line_id == plan.line_id]
         t0 = mine[0].stamp_ns
         series, force, status = build_series(truth, mine, t0)
+        robot = RobotSeries.from_states(states, t0)
         result = score_trial(series, start_px, end_px, h_star_mm, final_stage=final.stage)
         rec = TrialRecord(plan, start_px, end_px, h_star_mm, final.stage, final.reason, t0, result, series, force,
-                          status)
+                          status, robot)
         log.info("trial %s: %s (%s) approach %.2f s", plan.line_id, "ok" if result.success else "FAILED",
                  result.reason or final.reason, result.approach_time_s)
         return rec
 
-    def _follow(self, line_id: str) -> tuple[list[ServoStatus], list[SimTruth], ServoStatus]:
-        """Collect status and truth until servo ends ``line_id`` (done/aborted) or rejects it."""
+    def _follow(self, line_id: str) -> tuple[list[ServoStatus], list[SimTruth], list[RobotState], ServoStatus]:
+        """Collect status, truth and robot state until servo ends ``line_id`` (done/aborted) or
+        rejects it."""
         statuses: list[ServoStatus] = []
         truth: list[SimTruth] = []
+        states: list[RobotState] = []
         started = False
         deadline = time.monotonic() + self.cfg.trial_timeout_s
         while time.monotonic() < deadline:
             new_status = self._decode_all(self.status, ServoStatus, wait_s=0.2)
             truth += self._decode_all(self.truth, SimTruth)
+            states += self._decode_all(self.states, RobotState)
             for s in new_status:
                 statuses.append(s)
                 if f"target {line_id!r} rejected" in s.reason:
@@ -299,7 +341,7 @@ class TrialRunner:
                     continue
                 started = started or s.stage in (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
                 if started and s.stage in TERMINAL:
-                    return statuses, truth, s
+                    return statuses, truth, states, s
         raise ClientError(f"trial {line_id}: no outcome within {self.cfg.trial_timeout_s:.0f} s (wall)")
 
     def _truth_until(self, stamp_ns: int) -> list[SimTruth]:
@@ -313,7 +355,7 @@ class TrialRunner:
 
     def close(self) -> None:
         """Close this runner's subscriptions."""
-        for box in (self.status, self.features, self.height):
+        for box in (self.status, self.features, self.height, self.states):
             box.close()
 
 
@@ -359,6 +401,8 @@ def save_series(records: list[TrialRecord], path: str | Path) -> Path:
             f"{p}/status_t_s": r.status.t_s, f"{p}/status_stage": np.asarray(r.status.stage, dtype="U16"),
             f"{p}/status_beta": r.status.beta, f"{p}/status_error_px": r.status.error_px,
             f"{p}/status_height_err_mm": r.status.height_err_mm, f"{p}/status_progress": r.status.progress,
+            f"{p}/robot_t_s": r.robot.t_s, f"{p}/robot_mode": np.asarray(r.robot.mode, dtype="U16"),
+            f"{p}/robot_watchdog": r.robot.watchdog, f"{p}/robot_cmd_speed_mm_s": r.robot.cmd_speed_mm_s,
         })
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,8 @@
   SIGINT/SIGTERM (e.g. for ``drs --connect ... jacobian collect``, with ``--no-servo``).
 - ``drs twin-trials``: the same system, then :func:`drs_scan.trials.run_trials` on each sample;
   writes ``summary.json`` (campaign figures, per-trial rows, the command) and ``series.npz``.
+- ``drs twin-report SUMMARY.json ...``: markdown table rows of such campaigns (the tables of
+  ``docs/servo.md``), the failed trials, and optionally k-means cluster switching.
 
 robot_io and servo run under supervisord (:mod:`drs_scan.launch`, ``drs up``'s launcher) in a run
 directory of their own; the oracle is a subprocess of this command (it is not one of the
@@ -52,6 +54,9 @@ class TwinSystem:
     servo_set: list[str] = field(default_factory=list)
     oracle_set: list[str] = field(default_factory=list)
     ready_timeout_s: float = 120.0
+    robot_nice: int = 10
+    """Niceness added to robot_io: when the machine is short of CPU the simulated world (robot
+    time) slows down first, not servo and perception, which the twin's robot clock allows."""
 
     def robot_args(self) -> list[str]:
         """robot_io's overrides: sim backend, cameras off, pacing, truth rate, liveliness."""
@@ -88,6 +93,7 @@ def twin_system(spec: TwinSystem) -> Iterator[Any]:
         oracle = subprocess.Popen(cmd, env=env, stdout=oracle_log, stderr=subprocess.STDOUT)
         try:
             sup = launch.up(lcfg)
+            _renice(sup, "robot_io", spec.robot_nice)
             with ZenohBus(launch.client_bus_config(lcfg)) as bus:
                 launch.wait_alive(bus, Keys(), ["oracle"], spec.ready_timeout_s)
             log.info("twin system up in %s (oracle pid %d)", spec.run_dir, oracle.pid)
@@ -104,6 +110,18 @@ def twin_system(spec: TwinSystem) -> Iterator[Any]:
                 sup.shutdown()
             else:
                 launch.Supervisor(lcfg).shutdown()
+
+
+def _renice(sup: Any, program: str, increment: int) -> None:
+    """Lower the CPU priority of one supervised program (a child of this launch)."""
+    if increment <= 0:
+        return
+    out = sup.ctl("pid", program)
+    try:
+        pid = int(out.stdout.strip())
+        os.setpriority(os.PRIO_PROCESS, pid, os.getpriority(os.PRIO_PROCESS, pid) + increment)
+    except (ValueError, OSError) as exc:
+        log.warning("could not renice %s (%r): %s", program, out.stdout.strip(), exc)
 
 
 def _system_from_args(args: argparse.Namespace, servo: bool) -> TwinSystem:
@@ -189,6 +207,83 @@ def cmd_twin_trials(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fmt(x: Any, digits: int = 2) -> str:
+    return "–" if x is None or x != x else f"{x:.{digits}f}"
+
+
+def report_row(name: str, a: dict[str, Any]) -> str:
+    """One markdown table row of a campaign summary (:func:`drs_scan.trials.summary`)."""
+    wd = sum(1 for r in a.get("rows", []) if r.get("watchdog_s", 0) > 0)
+    cells = [name, f"{round(a['success_rate'] * a['trials'])}/{a['trials']}",
+             f"{_fmt(a['approach_time_s']['median'])} / {_fmt(a['approach_time_s']['p90'])}",
+             f"{_fmt(a['approach_end_px']['median'])} / {_fmt(a['approach_end_px']['max'])}",
+             f"{_fmt(a['approach_height_err_mm']['median'])} / {_fmt(a['approach_height_err_mm']['max'])}",
+             f"{_fmt(a['track_err_px']['tip']['mean'])} / {_fmt(a['track_err_px']['tip']['p90'])}",
+             f"{_fmt(a['track_err_px']['light']['mean'])} / {_fmt(a['track_err_px']['light']['p90'])}",
+             f"{_fmt(a['speed_mm_s']['mean'])} / {_fmt(a['speed_mm_s']['std'])}", str(wd)]
+    return "| " + " | ".join(cells) + " |"
+
+
+REPORT_HEADER = ("| run | success | approach s median / p90 | end px median / max | height err mm median / max "
+                 "| tip px mean / p90 | light px mean / p90 | speed mm/s mean / std | watchdog trials |\n"
+                 "|---|---|---|---|---|---|---|---|---|")
+
+
+def kmeans_switches(series_npz: str | Path, model: str | Path) -> dict[str, Any]:
+    """Per trial: how often the nearest k-means centre changes along the true feature trajectory
+    (approach and scan), and the longest run of back-and-forth switches (the seed's border
+    oscillation: A → B → A within 0.3 s)."""
+    import numpy as np
+
+    from services.servo.jacobian import load_estimator
+
+    est = load_estimator(model)
+    centres = est.to_arrays()["centres"]
+    z = np.load(series_npz)
+    out: dict[str, Any] = {}
+    for lid in sorted({k.split("/")[0] for k in z.files}):
+        t, stage = z[f"{lid}/t_s"], z[f"{lid}/stage"]
+        s = np.hstack([z[f"{lid}/tip_px"], z[f"{lid}/light_px"]])
+        active = np.isin(stage, ("approach", "scan"))
+        if not active.any():
+            continue
+        lab = np.argmin(((s[active, None, :] - centres[None]) ** 2).sum(-1), 1)
+        tt = t[active]
+        sw = np.flatnonzero(np.diff(lab) != 0) + 1
+        back = sum(1 for i, j in zip(sw[:-1], sw[1:], strict=False) if lab[j] == lab[i - 1] and tt[j] - tt[i] < 0.3)
+        out[lid] = {"switches": int(len(sw)), "back_and_forth": int(back), "clusters": sorted(set(lab.tolist()))}
+    return out
+
+
+def _run_name(summary_path: str) -> str:
+    d = Path(summary_path).parent
+    return d.parent.name if d.name == "out" else d.name
+
+
+def cmd_twin_report(args: argparse.Namespace) -> int:
+    """Markdown table rows of campaign summaries (and k-means switching, if asked)."""
+    print(REPORT_HEADER)
+    for path in args.summaries:
+        res = json.loads(Path(path).read_text())
+        name = args.names.pop(0) if args.names else _run_name(path)
+        print(report_row(name, res["all"]))
+        if args.per_sample:
+            for sample, a in res["samples"].items():
+                print(report_row(f"{name}: {sample}", a))
+    for path in args.summaries:
+        res = json.loads(Path(path).read_text())
+        for r in res["all"]["rows"]:
+            if not r["success"]:
+                print(f"- {_run_name(path)} {r['line_id']}: {r['reason']} (servo: {r['servo_reason']}; "
+                      f"final height {r['final_height_mm']} mm, min {r['min_height_mm']} mm, "
+                      f"max force {r['max_force_n']} N)")
+    if args.kmeans_model:
+        for path in args.summaries:
+            sw = kmeans_switches(Path(path).parent / "series.npz", args.kmeans_model)
+            print(json.dumps({"summary": path, "kmeans_switches": sw}))
+    return 0
+
+
 def _jsonable(x: Any) -> Any:
     import numpy as np
 
@@ -212,7 +307,7 @@ def _system_options(p: argparse.ArgumentParser, run_dir: str) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``oracle``, ``twin-up`` and ``twin-trials``."""
+    """Add ``oracle``, ``twin-up``, ``twin-trials`` and ``twin-report``."""
     p = sub.add_parser("oracle", help="oracle perception: features and height from simulation truth (testing)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="OracleConfig override")
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
@@ -233,3 +328,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--twin-seed", type=int, default=0, help="robot_io reset seed")
     p.add_argument("--speed-mm-s", type=float, default=5.0)
     p.set_defaults(func=cmd_twin_trials)
+
+    p = sub.add_parser("twin-report", help="markdown table of twin-trials summaries")
+    p.add_argument("summaries", nargs="+", help="summary.json files of drs twin-trials")
+    p.add_argument("--names", nargs="*", default=[], help="row names (default: the directory names)")
+    p.add_argument("--per-sample", action="store_true", help="a row per sample too")
+    p.add_argument("--kmeans-model", default="", help="count k-means cluster switches along the trials")
+    p.set_defaults(func=cmd_twin_report)

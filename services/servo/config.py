@@ -137,7 +137,7 @@ class StageConfig:
     """Stage machine. Approach ends when both features are within ``approach_tol_px`` of the
     line start and ``|h - h*| <= height_band_mm`` for ``dwell_s``; the feature error of that
     check is low-passed over ``settle_filter_s`` (noise of single frames does not reset the
-    dwell). The scan moves the image target along the line so the tip's horizontal speed is the
+    dwell). The scan moves the image target along the line so the tip moves at the
     target's ``speed_mm_s``."""
 
     approach_tol_px: float = 2.0
@@ -145,12 +145,15 @@ class StageConfig:
     dwell_s: float = 0.3
     settle_filter_s: float = 0.1  # low-pass (robot time) on the feature error for the settle check
     approach_timeout_s: float = 30.0
+    scan_gain_scale: float = 1.0  # visual-servo feedback gain during the scan, relative to the approach
+    scan_along_gain: float = 1.0  # weight of the along-line (Cartesian) part of that feedback
     scan_lead_soft_px: float = 6.0  # the target slows down when the tip lags more than this
     scan_lead_max_px: float = 15.0  # ... and stops when it lags this much
     scan_abort_err_px: float = 60.0  # tracking error that aborts a scan
     scan_speed_kp: float = 0.5  # speed loop on the target's advance (per unit relative error)
     scan_speed_ki_per_s: float = 0.5
     scan_speed_filter_s: float = 0.3  # low-pass on the measured tip speed
+    scan_speed_3d: bool = True  # the speed loop measures the 3-D tip speed (else horizontal only)
     scan_speed_warmup_s: float = 0.5  # feed-forward only for this long after the scan starts
     scan_rate_min_scale: float = 0.3
     scan_rate_max_scale: float = 3.0

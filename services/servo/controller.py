@@ -69,7 +69,7 @@ class ScanState:
 
     sigma_px: float = 0.0
     speed_integral: float = 0.0
-    speed_m_s: float = 0.0
+    speed_m_s: float | None = None  # starts at the set speed (no wind-up while the tip accelerates)
     end_since_ns: int | None = None
     rate_px_s: float = 0.0
     advanced_ns: int | None = None  # last robot time the target moved at > 10 % of its nominal rate
@@ -316,7 +316,7 @@ class ServoController:
         target, rate_px_s = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, 0.0)
         e = feature_error(s, target)
         self._error = e
-        a_vs = self.ibvs.action(j_inv, e, dt)
+        a_vs = self._scan_feedback(self.ibvs.action(j_inv, e, dt), j_inv)
         d = self.height.height_mm - tune.h_star_mm
         self._d_mm = d
         if self.cfg.mixer.height_compensation:
@@ -331,7 +331,10 @@ class ServoController:
             v = v + np.array([ff[0], ff[1], 0.0])  # along the surface; height comp. owns z
         v = final_limit(limit_descent(v, d, self.cfg.mixer), self.cfg.ibvs.max_speed_m_s)
         self._filter_error(e, dt)
+        before = self.stage
         self._check_progress(e, d, tune)
+        if before == Stage.APPROACH and self.stage == Stage.SCAN:
+            return self._control()  # the scan's first command now, not one feature frame later
         return v
 
     def _filter_error(self, e: np.ndarray, dt: float) -> None:
@@ -342,6 +345,26 @@ class ServoController:
         elif dt > 0:
             self._settle_err = self._settle_err + dt / (tau + dt) * (e - self._settle_err)
 
+    def _scan_feedback(self, a_vs: np.ndarray, j_inv: np.ndarray) -> np.ndarray:
+        """The visual-servo feedback during the scan: scaled by ``stages.scan_gain_scale`` and
+        its component along the line (the horizontal direction the feed-forward moves the tip,
+        ``J⁺ [d; d]``) weighted by ``stages.scan_along_gain``. The feed-forward and the speed
+        loop move the tip along the line; the feedback mostly holds it on the line (the tracking
+        error) and so injects less feature noise into the scan speed. Cartesian, not image,
+        components: a correction across the line in the oblique image is not across it on the
+        tissue."""
+        c = self.cfg.stages
+        if self.stage != Stage.SCAN or self.line is None:
+            return a_vs
+        out = np.array(a_vs, float) * c.scan_gain_scale
+        u = feedforward(j_inv, self.line.direction)
+        u[2] = 0.0
+        n = float(np.linalg.norm(u))
+        if n > 0 and c.scan_along_gain != 1.0:
+            u /= n
+            out -= (1.0 - c.scan_along_gain) * float(out @ u) * u
+        return out
+
     def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
         """Advance the image target along the line so the tip moves at the set speed."""
         assert self.line is not None and self.robot is not None
@@ -350,7 +373,9 @@ class ServoController:
         line = self.line
         v_set = line.speed_mm_s / 1000.0
         vel = np.asarray(self.robot.tip_vel_m_s, float)
-        meas = float(np.hypot(vel[0], vel[1])) if vel.size >= 2 else 0.0
+        meas = float(np.linalg.norm(vel[:3] if c.scan_speed_3d else vel[:2])) if vel.size >= 3 else 0.0
+        if sc.speed_m_s is None:
+            sc.speed_m_s = v_set
         a = dt / (c.scan_speed_filter_s + dt) if dt > 0 else 0.0
         sc.speed_m_s += a * (meas - sc.speed_m_s)
         # metres per pixel of target motion along the line, from the current J⁺

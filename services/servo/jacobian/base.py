@@ -9,6 +9,7 @@ import numpy as np
 from common.errors import ValidationError
 
 METHODS = ("gmm-lls", "kmeans-lls", "analytic")
+LLS_FITS = ("inverse", "forward")
 
 
 class InverseJacobian(Protocol):
@@ -53,6 +54,43 @@ def weighted_lls(s_dot: np.ndarray, v: np.ndarray, weights: np.ndarray | None = 
     lam = ridge * max(float(evals.mean()), 1e-18)
     inner = Q.T @ A @ Q + lam * np.eye(rank)
     return B @ Q @ np.linalg.solve(inner, Q.T)
+
+
+def weighted_forward_lls(s_dot: np.ndarray, v: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The local inverse Jacobian ``X`` (3, 4) as the pseudo-inverse of the forward least-squares
+    Jacobian ``J`` (4, 3) minimising ``sum_i w_i |ṡ_i - J v_i|²``.
+
+    Why forward: the noise is in ``ṡ`` (feature noise over short windows), while ``v`` comes
+    from the robot's kinematics and is nearly exact. Regressing ``v`` on noisy ``ṡ`` (the seed's
+    inverse fit, :func:`weighted_lls`) is the best *predictor* of ``v`` but its coefficients are
+    attenuated towards zero by ``var(signal) / (var(signal) + var(noise))`` (errors in
+    variables): the fitted ``J⁺`` is too small. Regressing ``ṡ`` on ``v`` puts the noise where
+    least squares expects it, so ``J`` is unbiased and ``pinv(J)`` is the inverse Jacobian
+    servoing needs (``J⁺ J = I``).
+    """
+    S = np.asarray(s_dot, float)
+    V = np.asarray(v, float)
+    if S.ndim != 2 or S.shape[1] != 4 or V.shape != (S.shape[0], 3):
+        raise ValidationError(f"LLS needs s_dot (N, 4) and v (N, 3), got {S.shape} and {V.shape}")
+    w = np.ones(len(S)) if weights is None else np.asarray(weights, float)
+    if w.sum() <= 0:
+        raise ValidationError("LLS weights sum to zero (empty cluster)")
+    Vw = V * w[:, None]
+    A = Vw.T @ V  # (3, 3) weighted scatter of the velocities
+    if np.linalg.cond(A) > 1e8:
+        raise ValidationError("LLS: the velocities of this cluster do not span 3-D space")
+    J = (S.T @ Vw) @ np.linalg.inv(A)  # (4, 3)
+    return np.linalg.pinv(J)
+
+
+def local_lls(s_dot: np.ndarray, v: np.ndarray, weights: np.ndarray | None, rank: int, fit: str) -> np.ndarray:
+    """One local model by ``fit`` = ``forward`` (:func:`weighted_forward_lls`) or ``inverse``
+    (:func:`weighted_lls` of that ``rank``)."""
+    if fit == "forward":
+        return weighted_forward_lls(s_dot, v, weights)
+    if fit == "inverse":
+        return weighted_lls(s_dot, v, weights, rank=rank)
+    raise ValidationError(f"unknown LLS fit {fit!r} (one of {', '.join(LLS_FITS)})")
 
 
 def check_state(s: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ import numpy as np
 
 from common.errors import ValidationError
 
-from .base import check_state, weighted_lls
+from .base import check_state, local_lls
 
 
 @dataclass
@@ -86,8 +86,10 @@ class GmmLls:
     @classmethod
     def fit(cls, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, *, n_clusters: int = 8,
             temperature: float = 1.0, blend: str = "softmax", seed: int = 0,
-            reg_covar_px2: float = 1.0, rank: int = 3) -> GmmLls:
-        """EM on ``s`` (N, 4), then responsibility-weighted LLS of ``v ≈ X_k ṡ`` per component."""
+            reg_covar_px2: float = 1.0, rank: int = 3, fit: str = "inverse") -> GmmLls:
+        """EM on ``s`` (N, 4), then one responsibility-weighted LLS per component: of
+        ``v ≈ X_k ṡ`` (``fit="inverse"``, the seed's) or of ``ṡ ≈ J_k v`` with ``X_k = pinv(J_k)``
+        (``fit="forward"``, see :func:`~.base.weighted_forward_lls`)."""
         from sklearn.mixture import GaussianMixture
 
         S = np.asarray(s, float)
@@ -97,7 +99,7 @@ class GmmLls:
                              random_state=seed, n_init=2, max_iter=300).fit(S)
         params = GaussianMixtureParams(gm.weights_, gm.means_, gm.covariances_)
         resp = params.posterior(S)
-        local = np.stack([weighted_lls(s_dot, v, resp[:, k], rank=rank) for k in range(n_clusters)])
+        local = np.stack([local_lls(s_dot, v, resp[:, k], rank, fit) for k in range(n_clusters)])
         return cls(params, local, temperature, blend)
 
     def weights(self, s: np.ndarray) -> np.ndarray:

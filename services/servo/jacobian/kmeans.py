@@ -8,7 +8,7 @@ import numpy as np
 
 from common.errors import ValidationError
 
-from .base import check_state, weighted_lls
+from .base import check_state, local_lls
 
 
 class KMeansLls:
@@ -22,8 +22,8 @@ class KMeansLls:
 
     @classmethod
     def fit(cls, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, *, n_clusters: int = 8,
-            seed: int = 0, rank: int = 3) -> KMeansLls:
-        """k-means on ``s`` (N, 4), then one LLS per cluster."""
+            seed: int = 0, rank: int = 3, fit: str = "inverse") -> KMeansLls:
+        """k-means on ``s`` (N, 4), then one LLS per cluster (``fit`` as :meth:`GmmLls.fit`)."""
         from sklearn.cluster import KMeans
 
         S = np.asarray(s, float)
@@ -31,7 +31,7 @@ class KMeansLls:
             raise ValidationError(f"{len(S)} samples are too few for {n_clusters} clusters")
         km = KMeans(n_clusters=n_clusters, n_init=4, random_state=seed).fit(S)
         labels = km.labels_
-        local = np.stack([weighted_lls(s_dot, v, (labels == k).astype(float), rank=rank) for k in range(n_clusters)])
+        local = np.stack([local_lls(s_dot, v, (labels == k).astype(float), rank, fit) for k in range(n_clusters)])
         return cls(km.cluster_centers_, local)
 
     def cluster(self, s: np.ndarray) -> int:

@@ -21,15 +21,15 @@ _CLASSES: dict[str, Any] = {"gmm-lls": GmmLls, "kmeans-lls": KMeansLls, "analyti
 
 def fit_estimator(method: str, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, tip_pos_m: np.ndarray,
                   *, n_clusters: int = 8, temperature: float = 1.0, blend: str = "softmax", seed: int = 0,
-                  light_model: str = "surface", rank: int = 3) -> InverseJacobian:
+                  light_model: str = "surface", rank: int = 3, fit: str = "inverse") -> InverseJacobian:
     """Fit ``method`` on a data set: feature states ``s`` (N, 4), their rates ``s_dot`` (N, 4),
-    tip velocities ``v`` (N, 3) and tip positions ``tip_pos_m`` (N, 3, for the analytic DLT). ``rank``: of the local LLS
-    (see :func:`~.base.weighted_lls`)."""
+    tip velocities ``v`` (N, 3) and tip positions ``tip_pos_m`` (N, 3, for the analytic DLT).
+    ``fit``/``rank``: how the local models are fitted (:func:`~.base.local_lls`)."""
     if method == "gmm-lls":
         return GmmLls.fit(s, s_dot, v, n_clusters=n_clusters, temperature=temperature, blend=blend, seed=seed,
-                           rank=rank)
+                          rank=rank, fit=fit)
     if method == "kmeans-lls":
-        return KMeansLls.fit(s, s_dot, v, n_clusters=n_clusters, seed=seed, rank=rank)
+        return KMeansLls.fit(s, s_dot, v, n_clusters=n_clusters, seed=seed, rank=rank, fit=fit)
     if method == "analytic":
         return AnalyticJacobian.calibrate(tip_pos_m, np.asarray(s)[:, :2], light_model)
     raise ValidationError(f"unknown Jacobian method {method!r} (one of {', '.join(METHODS)})")

@@ -174,3 +174,31 @@ def test_bad_inputs_are_named_errors() -> None:
     est = AnalyticJacobian(CAM, 0.5)
     with pytest.raises(ValidationError):
         est.inverse(np.array([1.0, np.nan, 2.0, 3.0]))
+
+
+def test_forward_fit_is_unbiased_where_the_inverse_fit_is_attenuated_by_feature_noise() -> None:
+    """Noise in ṡ (feature noise over short windows) shrinks an LLS of v on ṡ towards zero
+    (errors in variables); fitting ṡ on the nearly exact v and pseudo-inverting does not."""
+    from services.servo.jacobian.base import weighted_forward_lls
+
+    rng = np.random.default_rng(4)
+    J = true_jacobian(np.array([0.6, 0.0, SURFACE_Z + 0.01]))
+    v = rng.normal(0, 0.01, (4000, 3))
+    clean = v @ J.T
+    s_dot = clean + rng.normal(0, 0.6 * clean.std(), clean.shape)  # R² of the inverse fit ~0.7
+    inverse, forward = weighted_lls(s_dot, v), weighted_forward_lls(s_dot, v)
+    gain_inv = np.linalg.eigvals(inverse @ J).real
+    gain_fwd = np.linalg.eigvals(forward @ J).real
+    assert gain_inv.max() < 0.9  # J⁺J well below the identity: every direction attenuated
+    assert np.allclose(np.sort(gain_fwd), 1.0, atol=0.03)
+    assert rel_err(forward, np.linalg.pinv(J)) < 0.03 < 0.1 < rel_err(inverse, np.linalg.pinv(J))
+
+
+@pytest.mark.parametrize("method", ["gmm-lls", "kmeans-lls"])
+def test_cluster_methods_take_the_forward_fit(method: str) -> None:
+    x, s, s_dot, v = camera_data(1500, 6, noise_px_s=2.0)
+    est = fit_estimator(method, s, s_dot, v, x, n_clusters=4, fit="forward")
+    errs = [rel_err(est.inverse(si), np.linalg.pinv(true_jacobian(xi))) for si, xi in zip(s[:50], x[:50], strict=True)]
+    assert np.median(errs) < 0.1
+    with pytest.raises(ValidationError, match="unknown LLS fit"):
+        fit_estimator(method, s, s_dot, v, x, n_clusters=4, fit="sideways")

@@ -74,7 +74,7 @@ def test_rate_is_30_hz_of_robot_time_whatever_the_truth_rate() -> None:
     feats, heights = rig.out()
     assert len(feats) == len(heights) == pytest.approx(90, abs=1)
     gaps = np.diff([f.stamp_ns for f in feats]) / MS
-    assert 30 <= gaps.min() and gaps.max() <= 40 and gaps.mean() == pytest.approx(33.3, abs=0.5)
+    assert gaps.min() >= 30 and gaps.max() <= 40 and gaps.mean() == pytest.approx(33.3, abs=0.5)
 
 
 def test_noise_has_the_configured_spread_and_biases_shift_the_mean() -> None:

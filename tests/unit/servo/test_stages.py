@@ -181,6 +181,60 @@ def test_scan_speed_loop_raises_the_target_rate_when_the_tip_is_slow(fd: Feeder)
     assert fd.ctl._scan.rate_px_s > 1.2 * rate_ok
 
 
+def test_the_scan_commands_the_feed_forward_on_the_very_step_the_approach_ends(fd: Feeder) -> None:
+    fd.submit()
+    while fd.stage == Stage.APPROACH:
+        v = fd.step()
+    assert fd.stage == Stage.SCAN and v is not None and v[0] > 0.003  # moving along +u at once
+
+
+def test_scan_feedback_is_scaled_and_its_along_line_part_weighted_in_cartesian_space() -> None:
+    def first_scan_step(along_gain: float, gain_scale: float, offset_px: list[float]) -> np.ndarray:
+        cfg = ServoConfig()
+        cfg.stages.scan_along_gain, cfg.stages.scan_gain_scale = along_gain, gain_scale
+        f = Feeder(cfg)
+        f.run(0.1)
+        f.submit()
+        while f.stage == Stage.APPROACH:
+            f.step()
+        f.vel = [0.005, 0.0, 0.0]
+        f.s = [START[0] + offset_px[0], START[1] + offset_px[1]] * 2
+        return f.step()
+
+    # the tissue-plane direction of the line (+u here) is the feed-forward's: J⁺ [d; d], horizontal
+    u = AnalyticJacobian(CAM, 0.57).inverse(np.array(START * 2)) @ np.array([1.0, 0.0, 1.0, 0.0])
+    u[2] = 0.0
+    u /= np.linalg.norm(u)
+    for offset in ([-4.0, 0.0], [0.0, 4.0], [3.0, -3.0]):
+        full = first_scan_step(1.0, 1.0, offset) - first_scan_step(1.0, 1.0, [0.0, 0.0])
+        weak = first_scan_step(0.3, 1.0, offset) - first_scan_step(0.3, 1.0, [0.0, 0.0])
+        assert weak @ u == pytest.approx(0.3 * (full @ u), rel=0.05, abs=1e-6)
+        across = lambda v: v - (v @ u) * u  # noqa: E731
+        assert np.allclose(across(weak), across(full), rtol=0.05, atol=1e-6)  # the tracking correction is kept
+        half = first_scan_step(1.0, 0.5, offset) - first_scan_step(1.0, 0.5, [0.0, 0.0])
+        assert np.allclose(half, 0.5 * full, rtol=0.05, atol=1e-6)
+
+
+def test_scan_speed_loop_measures_the_3d_speed() -> None:
+    rates = {}
+    for three_d in (True, False):
+        cfg = ServoConfig()
+        cfg.stages.scan_speed_3d = three_d
+        f = Feeder(cfg)
+        f.run(0.1)
+        f.submit()
+        while f.stage == Stage.APPROACH:
+            f.step()
+        f.vel = [0.004, 0.0, 0.003]  # 5 mm/s along a slope: 4 mm/s horizontally
+        for _ in range(60):
+            tgt = f.ctl.line.point(f.ctl._scan.sigma_px)
+            f.s = [float(tgt[0]), float(tgt[1])] * 2
+            f.step()
+        rates[three_d] = f.ctl._scan.rate_px_s / f.ctl._scan.nominal_px_s
+    assert rates[True] == pytest.approx(1.0, abs=0.05)  # 3-D speed = set speed: no correction
+    assert rates[False] > 1.15  # horizontal only: the loop speeds the target up
+
+
 def test_target_waits_for_a_lagging_tip(fd: Feeder) -> None:
     fd.submit()
     fd.run(0.5)
