@@ -80,7 +80,7 @@ def example_messages() -> dict[type, Any]:
                                tip_vel_m_s=[0.0, 0.0, 0.0], cmd_vel_m_s=[0.0, 0.0, 0.0], mode="idle",
                                sample_id="liver_phantom"),
         Twist: Twist(stamp_ns=1_000_000_000, seq=0, linear_m_s=[0.001, 0.0, 0.0]),
-        EStop: EStop(engage=False, reason="fuzz", source="faults"),
+        EStop: EStop(engage=True, reason="fuzz", source="faults"),
         Features: Features(stamp_ns=1_000_000_000, seq=1, tip_px=[320.0, 240.0], light_px=[322.0, 250.0],
                            tip_cov_px2=[1.0, 0.0, 0.0, 1.0], light_cov_px2=[1.0, 0.0, 0.0, 1.0], tip_valid=True,
                            light_valid=True),
@@ -133,6 +133,7 @@ SUBSCRIPTIONS: dict[str, tuple[Subscription, ...]] = {
                 *(Subscription(f"spectro_cmd:{c}", Request, text_ok=True)
                   for c in ("calibrate", "integration", "status"))),
     "perception": (Subscription("camera_scene", Image), Subscription("camera_wrist", Image)),
+    "oracle": (Subscription("robot_state", RobotState), Subscription("sim_truth", SimTruth)),
     "recorder": (Subscription("robot_state", RobotState), Subscription("target", Target, text_ok=True),
                  Subscription("spectrum", Spectrum), Subscription("camera_scene", Image)),
 }
@@ -471,10 +472,10 @@ class StateTrace:
         moving = [s for s in self.between(after_ns) if s.commanding]
         return moving[-1].stamp_ns if moving else None
 
-    def stopped_at_ns(self, after_ns: int) -> int | None:
+    def stopped_at_ns(self, after_ns: int, until_ns: int | None = None) -> int | None:
         """First robot time at or after ``after_ns`` from which the tip speed stays below
-        0.1 mm/s to the end of the trace (None if it is still moving)."""
-        states = self.between(after_ns)
+        0.1 mm/s up to ``until_ns`` (None: the end of the trace); None if it is still moving."""
+        states = self.between(after_ns, until_ns)
         t: int | None = None
         for s in states:
             moving = s.speed_m_s >= STOPPED_M_S
@@ -685,3 +686,264 @@ def write_untrained_models(models_dir: Path) -> Path:
         checkpoint.save(checkpoint.path_for(models_dir, kind), kind, spec, checkpoint.build(kind, spec),
                         meta={"untrained": True})
     return models_dir
+
+
+# ----------------------------------------------------------------------------- the system under faults
+
+
+@dataclass
+class FaultSystemConfig:
+    """The system the fault tests and the soak run: services as processes under supervisord on
+    free loopback ports; robot_io on the twin with its cameras off (no fault here is about
+    rendering) and the oracle as perception unless ``perception`` is chosen instead."""
+
+    run_dir: str = "runs/faults"
+    services: list[str] = field(default_factory=lambda: ["robot_io", "oracle", "servo", "spectro", "recorder"])
+    real_time_factor: float = 1.0
+    truth_hz: float = 100.0
+    robot_set: list[str] = field(default_factory=list)
+    servo_set: list[str] = field(default_factory=list)
+    spectro_set: list[str] = field(default_factory=lambda: ["calibration.averages=3"])
+    oracle_set: list[str] = field(default_factory=list)
+    perception_set: list[str] = field(default_factory=list)
+    ready_timeout_s: float = 120.0
+    sample: str = "liver_phantom"
+    line_length_mm: float = 12.0
+    speed_mm_s: float = 5.0
+    start_height_mm: float = 2.0
+    """Start pose of the tip above the line start (mm): a short approach, the scan is what faults hit."""
+    twin_seed: int = 1
+
+
+def _set_args(sets: Sequence[str]) -> str:
+    return " ".join(f"--set {s}" for s in sets)
+
+
+class Series:
+    """Messages of one type from an inbox, decoded and kept in arrival order (a client's log)."""
+
+    def __init__(self, inbox: Inbox, cls: type) -> None:
+        self.inbox, self.cls = inbox, cls
+        self.items: list[Any] = []
+        self.decoder = codec.DecodeCounter(log)
+
+    def pump(self, wait_s: float = 0.0) -> list[Any]:
+        """Take what arrived (waiting up to ``wait_s`` for the first); returns the new items."""
+        first = self.inbox.recv(timeout_s=wait_s) if wait_s > 0 else None
+        new = []
+        for rx in ([first] if first is not None else []) + self.inbox.drain():
+            msg = self.decoder.decode(rx.key, rx.payload, self.cls)
+            if msg is not None:
+                new.append(msg)
+        self.items += new
+        return new
+
+    def wait(self, cond: Any, timeout_s: float, what: str) -> Any:
+        """The first newly arriving item satisfying ``cond`` (FaultError after ``timeout_s`` wall)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for item in self.pump(wait_s=0.1):
+                if cond(item):
+                    return item
+        raise FaultError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+class FaultSystem:
+    """A launched system plus a client: traces of robot state, servo status and spectra, and the
+    steps a fault test needs (start a scan, reach mid-scan, kill or pause a service, wait for the
+    supervisor's restart). Use as a context manager."""
+
+    def __init__(self, cfg: FaultSystemConfig) -> None:
+        from . import launch
+
+        self.cfg = cfg
+        self.keys = Keys()
+        ports = {s: _free_port() for s in launch.SERVICES}
+        extra = {"robot_io": _set_args(["backend=sim", "scene.enabled=false", "wrist.enabled=false",
+                                        f"real_time_factor={cfg.real_time_factor}", f"truth_hz={cfg.truth_hz}",
+                                        *cfg.robot_set]),
+                 "servo": _set_args(cfg.servo_set), "spectro": _set_args(cfg.spectro_set),
+                 "oracle": _set_args(cfg.oracle_set), "perception": _set_args(cfg.perception_set)}
+        self.lcfg = launch.LaunchConfig(run_dir=cfg.run_dir, services=list(cfg.services), ports=ports,
+                                        ready_timeout_s=cfg.ready_timeout_s, extra_args=extra)
+        self.sup: Any = None
+        self.bus: Any = None
+        self.client: Any = None
+        self.lines = 0
+
+    # ------------------------------------------------------------------ life cycle
+
+    def __enter__(self) -> FaultSystem:
+        self.up()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.down()
+
+    def up(self) -> None:
+        """Start supervisord and the services, join the bus, calibrate the spectrometer."""
+        from common.bus import ZenohBus
+
+        from . import launch
+        from .client import SystemClient
+
+        Path(self.cfg.run_dir).mkdir(parents=True, exist_ok=True)
+        launch.Supervisor(self.lcfg).shutdown()  # one left over in this run directory
+        self.sup = launch.up(self.lcfg)
+        self.bus = ZenohBus(launch.client_bus_config(self.lcfg))
+        self.client = SystemClient(self.bus, self.keys)
+        self.watches = {s: self.bus.watch_liveliness(self.keys.alive(s)) for s in self.cfg.services}
+        self.trace = StateTrace(self.bus.subscribe(self.keys.robot_state, capacity=500_000))
+        self.status = Series(self.bus.subscribe(self.keys.servo_status, capacity=100_000), ServoStatus)
+        self.spectra = Series(self.bus.subscribe(self.keys.spectrum, capacity=100_000), Spectrum)
+        self.trace.wait(lambda s: True, self.cfg.ready_timeout_s, "robot state")
+        self.client.robot("reset", seed=self.cfg.twin_seed)
+        if "spectro" in self.cfg.services:
+            self.calibrate()
+
+    def down(self) -> None:
+        """Close the client and stop everything."""
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+        if self.sup is not None:
+            self.sup.shutdown()
+            self.sup = None
+
+    def calibrate(self) -> None:
+        """Dark then white reference (the sim spectrometer needs no lamp switching)."""
+        self.client.spectro("calibrate", kind="dark")
+        self.client.spectro("calibrate", kind="white")
+
+    @property
+    def perception(self) -> str:
+        """The program that plays perception (``oracle`` or ``perception``)."""
+        return "oracle" if "oracle" in self.cfg.services else "perception"
+
+    @property
+    def log_dir(self) -> Path:
+        """Where supervisord puts the service logs."""
+        return Path(self.cfg.run_dir) / "logs"
+
+    # ------------------------------------------------------------------ processes
+
+    def pid(self, service: str) -> int:
+        """The service's pid under the supervisor."""
+        return service_pid(self.sup, service)
+
+    def signal(self, service: str, sig: int) -> int:
+        """Send ``sig`` to a service; returns its pid."""
+        return signal_service(self.sup, service, sig)
+
+    def wait_token(self, service: str, alive: bool, timeout_s: float = 60.0) -> None:
+        """Wait until the service's liveliness token is (or is no longer) on the bus."""
+        watch = self.watches[service]
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if watch.alive() == alive:
+                return
+            self.trace.pump(wait_s=0.05)
+        raise FaultError(f"{service} token still {'absent' if alive else 'present'} after {timeout_s:.0f} s")
+
+    def wait_restarted(self, service: str, old_pid: int, timeout_s: float = 90.0) -> int:
+        """Wait until the supervisor runs the service again under a new pid and its token is
+        back; returns the new pid."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            state, pid = program_state(self.sup, service)
+            if state == "RUNNING" and pid not in (None, old_pid):
+                self.wait_token(service, True, max(1.0, deadline - time.monotonic()))
+                return int(pid)  # type: ignore[arg-type]
+            self.trace.pump(wait_s=0.2)
+        raise FaultError(f"{service} was not restarted by the supervisor within {timeout_s:.0f} s")
+
+    # ------------------------------------------------------------------ scans
+
+    def line_px(self, sample: str | None = None, length_mm: float | None = None) -> tuple[list[float], list[float],
+                                                                                          tuple[float, float]]:
+        """A line along x across the middle of ``sample`` (scene pixels), and its start (x, y) m."""
+        sample = sample or self.cfg.sample
+        half = (length_mm or self.cfg.line_length_mm) / 2000.0
+        self.client.truth_inbox().drain()  # whatever junk a fault test put on drs/sim/truth
+        centre = self.client.robot("sample", id=sample)["tip_pos_m"]
+        start_xy = (centre[0] - half, centre[1])
+        a = self.client.surface_pixel(*start_xy)
+        b = self.client.surface_pixel(centre[0] + half, centre[1])
+        return [float(v) for v in a], [float(v) for v in b], start_xy
+
+    def start_line(self, *, sample: str | None = None, sample_id: str = "", length_mm: float | None = None,
+                   start_height_mm: float | None = None, speed_mm_s: float | None = None) -> str:
+        """Place the tip above the start of a fresh line on ``sample`` and send the line to
+        servo; returns its line id once servo has accepted it."""
+        self.wait_idle()
+        start_px, end_px, start_xy = self.line_px(sample, length_mm)
+        height = self.cfg.start_height_mm if start_height_mm is None else start_height_mm
+        placed = self.client.robot("place", x_m=start_xy[0], y_m=start_xy[1], height_mm=height)
+        features = self.bus.subscribe(self.keys.features, capacity=8)
+        self.client.wait_message(features, Features, lambda f: f.stamp_ns >= int(placed["time_ns"]),
+                                 self.cfg.ready_timeout_s, "perception outputs after the placement")
+        features.close()
+        self.lines += 1
+        line_id = f"fault-{os.getpid()}-{self.lines}"
+        self.status.pump()
+        self.bus.publish(self.keys.target, Target(start_px, end_px, speed_mm_s or self.cfg.speed_mm_s, line_id,
+                                                  sample_id))
+        accepted = self.status.wait(
+            lambda s: (s.line_id == line_id and s.stage == "approach") or f"target {line_id!r} rejected" in s.reason,
+            30.0, f"servo accepting {line_id}")
+        if accepted.stage != "approach" or accepted.line_id != line_id:
+            raise FaultError(accepted.reason)
+        return line_id
+
+    def wait_stage(self, line_id: str, stages: Sequence[str], timeout_s: float = 60.0,
+                   min_progress: float = 0.0) -> ServoStatus:
+        """The first status of ``line_id`` in one of ``stages`` (with at least ``min_progress``)."""
+        for s in self.status.items:
+            if s.line_id == line_id and s.stage in stages and s.progress >= min_progress:
+                return s
+        return self.status.wait(lambda s: s.line_id == line_id and s.stage in stages and s.progress >= min_progress,
+                                timeout_s, f"{line_id} in {list(stages)}")
+
+    def mid_scan(self, line_id: str, progress: float = 0.15, timeout_s: float = 60.0) -> ServoStatus:
+        """Wait until servo is scanning ``line_id`` and has covered ``progress`` of it."""
+        return self.wait_stage(line_id, ["scan"], timeout_s, min_progress=progress)
+
+    def servo_stage(self) -> ServoStatus:
+        """Servo's newest status (waits for one)."""
+        new = self.status.pump(wait_s=0.5)
+        if new:
+            return new[-1]
+        return self.status.wait(lambda s: True, 10.0, "servo status")
+
+    def wait_idle(self, timeout_s: float = 60.0) -> None:
+        """Wait until servo accepts targets and robot_io holds still in idle (not e-stopped)."""
+        self.status.wait(lambda s: s.stage in ("idle", "done", "aborted"), timeout_s, "servo ready")
+        self.trace.wait(lambda s: s.mode == "idle" and not s.estop, timeout_s, "robot idle")
+
+    def ensure_running(self, timeout_s: float = 90.0) -> None:
+        """Start any program that is not running (a test that failed half-way) and wait for
+        every token."""
+        for service in self.cfg.services:
+            state, _ = program_state(self.sup, service)
+            if state not in ("RUNNING", "STARTING"):
+                log.warning("%s is %s: starting it", service, state)
+                self.sup.ctl("start", service)
+            elif state == "RUNNING":
+                self.signal(service, signal.SIGCONT)  # harmless, unless left paused by a failed test
+        for service in self.cfg.services:
+            self.wait_token(service, True, timeout_s)
+
+    def recover(self) -> None:
+        """Back to a clean state between faults: release the e-stop, clear a protective stop."""
+        self.bus.publish(self.keys.estop, EStop(engage=False, reason="fault test recovery", source="faults"),
+                         QoS.CONTROL)
+        self.trace.wait(lambda s: not s.estop, 30.0, "e-stop released")
+        self.client.robot("clear")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
