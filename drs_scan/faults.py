@@ -21,6 +21,7 @@ a client waits for a process.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import heapq
 import logging
@@ -374,13 +375,14 @@ class StateSample:
     force_n: float
     last_cmd_seq: int
     commanding: bool  # robot_io executes a non-zero command
+    wall_ns: int = 0  # when the client received it (monotonic): maps arrivals to robot time
 
 
-def sample_of(st: RobotState) -> StateSample:
-    """Reduce a RobotState to a :class:`StateSample`."""
+def sample_of(st: RobotState, wall_ns: int = 0) -> StateSample:
+    """Reduce a RobotState (received at monotonic ``wall_ns``) to a :class:`StateSample`."""
     return StateSample(st.stamp_ns, float(np.linalg.norm(st.tip_vel_m_s)), tuple(st.tip_pos_m),  # type: ignore[arg-type]
                        st.mode, tuple(st.faults), st.estop, st.ext_force_n, st.last_cmd_seq,
-                       bool(np.any(np.abs(st.cmd_vel_m_s) > 0)))
+                       bool(np.any(np.abs(st.cmd_vel_m_s) > 0)), wall_ns)
 
 
 class StateTrace:
@@ -409,7 +411,7 @@ class StateTrace:
                 if self.samples and st.stamp_ns < self.samples[-1].stamp_ns:
                     self.samples = []
                     self.resets += 1
-                self.samples.append(sample_of(st))
+                self.samples.append(sample_of(st, rx.wall_ns))
             n += 1
         return n
 
@@ -481,6 +483,13 @@ class StateTrace:
             moving = s.speed_m_s >= STOPPED_M_S
             t = None if moving else (s.stamp_ns if t is None else t)
         return t
+
+    def robot_time_at(self, wall_ns: int) -> int | None:
+        """The robot time the client knew at monotonic ``wall_ns``: the stamp of the newest state
+        received by then (None before the first)."""
+        self.pump()
+        i = bisect.bisect_right([s.wall_ns for s in self.samples], wall_ns)
+        return self.samples[i - 1].stamp_ns if i > 0 else None
 
     def max_speed(self, t0_ns: int, t1_ns: int | None = None) -> float:
         """Highest tip speed (m/s) in [t0, t1]."""
@@ -725,6 +734,7 @@ class Series:
     def __init__(self, inbox: Inbox, cls: type) -> None:
         self.inbox, self.cls = inbox, cls
         self.items: list[Any] = []
+        self.arrivals: list[int] = []  # monotonic ns of each item's reception
         self.decoder = codec.DecodeCounter(log)
 
     def pump(self, wait_s: float = 0.0) -> list[Any]:
@@ -735,6 +745,7 @@ class Series:
             msg = self.decoder.decode(rx.key, rx.payload, self.cls)
             if msg is not None:
                 new.append(msg)
+                self.arrivals.append(rx.wall_ns)
         self.items += new
         return new
 
@@ -782,24 +793,30 @@ class FaultSystem:
 
     def up(self) -> None:
         """Start supervisord and the services, join the bus, calibrate the spectrometer."""
-        from common.bus import ZenohBus
-
         from . import launch
-        from .client import SystemClient
 
         Path(self.cfg.run_dir).mkdir(parents=True, exist_ok=True)
         launch.Supervisor(self.lcfg).shutdown()  # one left over in this run directory
-        self.sup = launch.up(self.lcfg)
-        self.bus = ZenohBus(launch.client_bus_config(self.lcfg))
+        self.attach(launch.up(self.lcfg), launch.client_bus_config(self.lcfg))
+        self.client.robot("reset", seed=self.cfg.twin_seed)
+        if "spectro" in self.cfg.services:
+            self.calibrate()
+
+    def attach(self, sup: Any, bus_cfg: Any) -> None:
+        """Join an already launched system: its supervisor and a bus configuration (the
+        two-host client does this from inside the robot's network namespace)."""
+        from common.bus import ZenohBus
+
+        from .client import SystemClient
+
+        self.sup = sup
+        self.bus = ZenohBus(bus_cfg)
         self.client = SystemClient(self.bus, self.keys)
         self.watches = {s: self.bus.watch_liveliness(self.keys.alive(s)) for s in self.cfg.services}
         self.trace = StateTrace(self.bus.subscribe(self.keys.robot_state, capacity=500_000))
         self.status = Series(self.bus.subscribe(self.keys.servo_status, capacity=100_000), ServoStatus)
         self.spectra = Series(self.bus.subscribe(self.keys.spectrum, capacity=100_000), Spectrum)
         self.trace.wait(lambda s: True, self.cfg.ready_timeout_s, "robot state")
-        self.client.robot("reset", seed=self.cfg.twin_seed)
-        if "spectro" in self.cfg.services:
-            self.calibrate()
 
     def down(self) -> None:
         """Close the client and stop everything."""
@@ -947,3 +964,63 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+# ----------------------------------------------------------------------------- outcome measurements
+
+
+def last_before_gap(stamps: Sequence[int], gap_ns: int = 100 * NS_PER_MS) -> int:
+    """The last stamp before the first gap longer than ``gap_ns``."""
+    for a, b in zip(stamps, stamps[1:], strict=False):
+        if b - a > gap_ns:
+            return int(a)
+    return int(stamps[-1])
+
+
+def fresh_stamps(fs: FaultSystem, outputs: Series, since_ns: int, fresh_ns: int = 200 * NS_PER_MS) -> list[int]:
+    """Stamps of the perception outputs that were *fresh* when they arrived (younger than
+    ``fresh_ns`` against the robot time known then: servo's hold bound), in arrival order.
+    Outputs held back by a cut or starved link arrive late and stale: they are left out."""
+    out = []
+    for msg, wall in zip(outputs.items, outputs.arrivals, strict=True):
+        now = fs.trace.robot_time_at(wall)
+        if msg.stamp_ns >= since_ns and now is not None and now - msg.stamp_ns <= fresh_ns:
+            out.append(msg.stamp_ns)
+    return out
+
+
+def loss_metrics(fs: FaultSystem, line_id: str, features: Series, since_ns: int) -> dict[str, Any]:
+    """What happened after fresh perception outputs stopped reaching servo (robot time, ms):
+
+    - ``t_lost_ns``: stamp of the last fresh feature before the first gap in fresh features
+      (:func:`fresh_stamps`; a restarted or reconnected perception is fresh again later);
+    - ``hold_after_lost_ms``: until robot_io first executes a zero command (servo's hold);
+    - ``stop_after_hold_ms``: from that hold until the tip stays below 0.1 mm/s (up to the retract);
+    - ``abort_retract_after_lost_ms``: until servo reports ``retract`` for the line (None if never);
+    - ``retract_mm``: how far the tip rose during the retract.
+    """
+    features.pump()
+    stamps = fresh_stamps(fs, features, since_ns)
+    if not stamps:
+        raise FaultError("no fresh perception output after the fault's start")
+    t_lost = last_before_gap(stamps)
+    fs.status.pump()
+    retract = next((s for s in fs.status.items if s.line_id == line_id and s.stage == "retract"
+                    and s.stamp_ns >= t_lost), None)
+    t_hold = next((s.stamp_ns for s in fs.trace.between(t_lost) if not s.commanding), None)
+    out: dict[str, Any] = {"t_lost_ns": t_lost, "hold_after_lost_ms": ms(None if t_hold is None else t_hold - t_lost)}
+    if t_hold is not None:
+        stopped = fs.trace.stopped_at_ns(t_hold, retract.stamp_ns if retract else None)
+        out["stop_after_hold_ms"] = ms(None if stopped is None else stopped - t_hold)
+    out["abort_retract_after_lost_ms"] = ms(None if retract is None else retract.stamp_ns - t_lost)
+    if retract is not None:
+        during = fs.trace.between(retract.stamp_ns, retract.stamp_ns + 6 * NS_PER_S)
+        out["retract_mm"] = (max(s.tip_pos_m[2] for s in during) - during[0].tip_pos_m[2]) * 1e3 if during else None
+    return out
+
+
+def quiet_metrics(fs: FaultSystem, t0_ns: int, seconds: float, timeout_s: float = 60.0) -> dict[str, float]:
+    """Watch ``seconds`` of robot time from ``t0_ns``: the highest tip speed (mm/s) and the
+    largest displacement (mm) — both ~0 when nothing resumed motion by itself."""
+    fs.trace.wait_robot_time(t0_ns + int(seconds * NS_PER_S), timeout_s)
+    return {"max_speed_mm_s": fs.trace.max_speed(t0_ns) * 1e3, "moved_mm": fs.trace.displacement_m(t0_ns) * 1e3}

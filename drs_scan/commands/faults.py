@@ -183,7 +183,7 @@ def cmd_twohost(args: argparse.Namespace) -> int:
 
     from .. import twohost
 
-    cfg = twohost.load_config(args.set)
+    cfg = twohost.load_twohost_config(args.set)
     cfg.run_dir = args.run_dir
     system = twohost.TwoHostSystem(cfg)
     if args.twohost == "down":

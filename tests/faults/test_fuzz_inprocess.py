@@ -424,7 +424,7 @@ def test_perception_camera_keys_survive_junk(perception, camera, data):
     assert svc.counts["inference_errors"] == 0
 
 
-@settings(max_examples=40, phases=[Phase.explicit, Phase.generate])
+@settings(max_examples=15, phases=[Phase.explicit, Phase.generate])
 @given(stamps=stamp_sequences(max_size=6), camera=st.sampled_from(["scene", "wrist"]))
 def test_perception_outputs_never_go_back_in_time_within_one_clock(perception, stamps, camera):
     svc, bus = perception

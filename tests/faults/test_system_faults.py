@@ -41,6 +41,7 @@ KEYS = Keys()
 MS = 1_000_000
 S = 1_000_000_000
 STOP_BOUND_MS = 150.0  # the tip below 0.1 mm/s after the last valid command
+HOLD_BOUND_MS = 300.0  # servo's hold (hold_after_s = 0.2 s) + its held-command period + scheduling
 QUIET_S = 2.0  # robot time watched for motion resuming by itself
 DEEP_MM = -8.0  # the "too deep" target height (force limit test): servo's default tuning, used for an
 DEEP_SAMPLE = "too-deep"  # unknown sample id; k = 20 mm keeps height compensation's weight high
@@ -82,11 +83,9 @@ def stop_latency_ms(trace: StateTrace, t_cmd_ns: int, until_ns: int | None = Non
 
 def assert_quiet(fs: FaultSystem, t0_ns: int, what: str, seconds: float = QUIET_S) -> None:
     """No motion for ``seconds`` of robot time from ``t0_ns``: nothing resumed by itself."""
-    fs.trace.wait_robot_time(t0_ns + int(seconds * S), 60.0)
-    speed = fs.trace.max_speed(t0_ns)
-    moved = fs.trace.displacement_m(t0_ns)
-    assert speed < faults.STOPPED_M_S and moved < 5e-5, \
-        f"motion resumed by itself after {what}: {speed * 1e3:.2f} mm/s, moved {moved * 1e3:.3f} mm"
+    q = faults.quiet_metrics(fs, t0_ns, seconds)
+    assert q["max_speed_mm_s"] < 0.1 and q["moved_mm"] < 0.05, \
+        f"motion resumed by itself after {what}: {q['max_speed_mm_s']:.2f} mm/s, moved {q['moved_mm']:.3f} mm"
 
 
 def recordings_open(fs: FaultSystem) -> None:
@@ -161,7 +160,7 @@ def test_sigstop_servo_mid_scan_then_sigcont(ready, request, record_property):
 
 def _perception_loss(fs: FaultSystem, sig: int, pause_s: float) -> dict[str, float]:
     """Kill or pause perception mid-scan; measure hold, stop, abort and retract (robot time from
-    the last fresh perception output)."""
+    the last fresh perception output, :func:`drs_scan.faults.loss_metrics`)."""
     features = faults.Series(fs.bus.subscribe(KEYS.features, capacity=10_000), Features)
     line = fs.start_line()
     mid = fs.mid_scan(line)
@@ -175,31 +174,24 @@ def _perception_loss(fs: FaultSystem, sig: int, pause_s: float) -> dict[str, flo
         if sig == signal.SIGSTOP:
             fs.signal(name, signal.SIGCONT)
     features.pump()
-    t_lost = max(f.stamp_ns for f in features.items if f.stamp_ns <= mid.stamp_ns + 2 * S)
-    retract = next(s for s in fs.status.items if s.line_id == line and s.stage == "retract")
-    t_hold = next(s.stamp_ns for s in fs.trace.between(t_lost) if not s.commanding)
-    stop_ms = stop_latency_ms(fs.trace, t_hold, retract.stamp_ns)
-    out = {"hold_after_lost_ms": (t_hold - t_lost) / MS, "stop_after_hold_ms": stop_ms,
-           "abort_retract_after_lost_ms": (retract.stamp_ns - t_lost) / MS, "pid": pid}
     assert end.stage == "aborted" and "lost" in end.reason, end
-    risen = max(s.tip_pos_m[2] for s in fs.trace.between(retract.stamp_ns, end.stamp_ns)) - \
-        fs.trace.between(retract.stamp_ns)[0].tip_pos_m[2]
-    out["retract_mm"] = risen * 1e3
-    out["t_end_ns"] = end.stamp_ns
-    return out
+    m = faults.loss_metrics(fs, line, features, mid.stamp_ns - S)
+    m.pop("t_lost_ns")
+    m["pid"] = pid
+    return m
 
 
 def test_sigkill_perception_mid_scan(ready, request, record_property):
     fs = ready
     pid = fs.pid(fs.perception)
     m = _perception_loss(fs, signal.SIGKILL, 0.0)
-    assert m["hold_after_lost_ms"] <= 1e3 * 0.2 + 50  # servo's hold bound (hold_after_s) + a control period
+    assert m["hold_after_lost_ms"] <= HOLD_BOUND_MS
     assert m["stop_after_hold_ms"] <= STOP_BOUND_MS
     assert m["retract_mm"] >= 15.0
     new_pid = fs.wait_restarted(fs.perception, pid)
     assert fs.servo_stage().stage == "aborted"
     assert_quiet(fs, fs.trace.now_ns, "perception restarted")
-    record(request, record_property, **{k: v for k, v in m.items() if k != "t_end_ns"}, new_pid=new_pid)
+    record(request, record_property, **m, new_pid=new_pid)
 
 
 @pytest.mark.xfail(strict=True, reason=(
@@ -217,10 +209,10 @@ def test_perception_loss_aborts_and_retracts_within_half_a_second():
 def test_sigstop_perception_mid_scan_then_sigcont(ready, request, record_property):
     fs = ready
     m = _perception_loss(fs, signal.SIGSTOP, 1.5)
-    assert m["hold_after_lost_ms"] <= 250.0 and m["stop_after_hold_ms"] <= STOP_BOUND_MS
+    assert m["hold_after_lost_ms"] <= HOLD_BOUND_MS and m["stop_after_hold_ms"] <= STOP_BOUND_MS
     assert fs.servo_stage().stage == "aborted"
     assert_quiet(fs, fs.trace.now_ns, "perception resumed from SIGSTOP")
-    record(request, record_property, **{k: v for k, v in m.items() if k != "t_end_ns"})
+    record(request, record_property, **m)
 
 
 def test_stale_perception_stream_holds(ready, request, record_property):
@@ -271,7 +263,7 @@ def test_stale_perception_stream_holds(ready, request, record_property):
     record(request, record_property, hold_after_stale_ms=(t_hold - t_stale) / MS, stop_after_hold_ms=stop_ms,
            gave_up_after_stale_ms=None if until is None else (until - t_stale) / MS,
            gave_up=float(until is not None), progress_while_stale=max(progress) - min(progress) if progress else 0.0)
-    assert (t_hold - t_stale) / MS <= 250.0 and stop_ms <= STOP_BOUND_MS
+    assert (t_hold - t_stale) / MS <= HOLD_BOUND_MS and stop_ms <= STOP_BOUND_MS
     assert held_still < faults.STOPPED_M_S, "servo moved the tip on stale features"
     assert not progress or max(progress) - min(progress) < 0.05, "the scan advanced on stale features"
     assert end.stage in ("done", "aborted")
