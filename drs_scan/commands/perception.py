@@ -110,6 +110,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--limit", type=int, default=0, help="use at most this many training frames")
         p.add_argument("--steps-per-epoch", type=int, default=0)
         p.add_argument(
+            "--init", default="", metavar="CHECKPOINT", help="go on training from this checkpoint (its spec is kept)"
+        )
+        p.add_argument("--jitter-px", type=float, default=None, help="crop jitter of tip_fine / light training (px)")
+        p.add_argument(
             "--spec",
             action="append",
             default=[],
@@ -184,7 +188,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             steps_per_epoch=args.steps_per_epoch,
             command=_command_line(args, "train", task),
             overrides=overrides,
+            init_from=args.init,
         )
+        if args.jitter_px is not None:
+            cfg.tip_jitter_px = cfg.light_jitter_px = args.jitter_px
         report = train(task, cfg)
         path = Path(args.out) / f"train_{task}.json"
         path.write_text(json.dumps(report, indent=2, sort_keys=True, default=float) + "\n")

@@ -41,7 +41,10 @@ class HeightSpec:
     ``scale_mm`` + ``offset_mm`` is the contact height in mm."""
 
     width_mult: float = 0.125
-    input_hw: list[int] = field(default_factory=lambda: [64, 64])
+    input_hw: list[int] = field(default_factory=lambda: [96, 96])
+    crop_yxhw: list[int] = field(default_factory=lambda: [16, 32, 96, 96])
+    """Region of the 160×120 wrist frame the spot stays in at every height (top, left, height,
+    width; empty = the whole frame), taken before resizing to ``input_hw``."""
     scale_mm: float = 10.0
     offset_mm: float = 0.0
 
@@ -74,7 +77,7 @@ def full_profile() -> ModelSpecs:
     return ModelSpecs(
         tip=TipSpec(width_mult=0.5, depth_mult=0.33, head_stride=4, input_hw=[480, 640], refine=False),
         light=LightSpec(width_mult=1.0, crop_hw=[256, 256]),
-        height=HeightSpec(width_mult=1.0, input_hw=[128, 128]),
+        height=HeightSpec(width_mult=1.0, input_hw=[120, 160], crop_yxhw=[]),
         spectral=SpectralSpec(width_mult=1.0, n_bins=256),
     )
 

@@ -197,14 +197,24 @@ class Pipeline:
         return det.conf, point, box
 
     def _refine_tip(self, rgb: np.ndarray, point: tuple[float, float], spec: TipSpec) -> tuple[float, float]:
+        """Fine stage on a full-resolution square around ``point``; if it moved the point by more
+        than an eighth of the square, once more around the new point (the coarse stage's
+        outliers then still end up near the crop centre, where the fine stage was trained)."""
         size = (spec.fine_crop_px, spec.fine_crop_px)
-        x0, y0 = crop_origin(point, size, rgb.shape[:2])
         assert self.nets.tip_fine is not None
-        out = self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device))
-        fine = decode(out, spec.head_stride)[0]
-        if fine.conf < self.tip_conf_threshold:
-            return point
-        return fine.point[0] + x0, fine.point[1] + y0
+        for _ in range(2):
+            x0, y0 = crop_origin(point, size, rgb.shape[:2])
+            fine = decode(self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device)), spec.head_stride)[
+                0
+            ]
+            if fine.conf < self.tip_conf_threshold:
+                return point
+            new = (fine.point[0] + x0, fine.point[1] + y0)
+            moved = float(np.hypot(new[0] - point[0], new[1] - point[1]))
+            point = new
+            if moved <= spec.fine_crop_px / 8:
+                break
+        return point
 
     @torch.inference_mode()
     def segment_light(
@@ -250,11 +260,21 @@ class Pipeline:
     def wrist(self, grey: np.ndarray) -> float:
         """Contact height in mm from one grey wrist frame."""
         spec = self.nets.height_spec
-        if grey.ndim == 3:
-            grey = cv2.cvtColor(grey, cv2.COLOR_RGB2GRAY)
-        small = cv2.resize(grey, (spec.input_hw[1], spec.input_hw[0]), interpolation=cv2.INTER_AREA)
-        y = float(self.nets.height(to_tensor(small, self.device))[0])
+        y = float(self.nets.height(to_tensor(wrist_input(grey, spec), self.device))[0])
         return y * spec.scale_mm + spec.offset_mm
+
+
+def wrist_input(grey: np.ndarray, spec: HeightSpec) -> np.ndarray:
+    """The height network's input: the spec's crop of a grey (or RGB) wrist frame, resized to
+    ``input_hw`` (uint8, H×W)."""
+    if grey.ndim == 3:
+        grey = cv2.cvtColor(grey, cv2.COLOR_RGB2GRAY)
+    if spec.crop_yxhw:
+        y0, x0, h, w = spec.crop_yxhw
+        grey = take_crop(grey, (x0, y0), (h, w))
+    if list(grey.shape[:2]) != list(spec.input_hw):
+        grey = cv2.resize(grey, (spec.input_hw[1], spec.input_hw[0]), interpolation=cv2.INTER_AREA)
+    return grey
 
 
 def set_threads(num_threads: int) -> None:

@@ -38,7 +38,7 @@ from . import checkpoint
 from .config import PROFILES, HeightSpec, LightSpec, SpectralSpec, TipSpec
 from .dataset import SceneSet, WristSet, load_scene, load_wrist
 from .nets.tip import decode, detector_loss
-from .pipeline import largest_blob
+from .pipeline import largest_blob, wrist_input
 from .spectral import resample
 
 log = logging.getLogger(__name__)
@@ -63,11 +63,13 @@ class TrainConfig:
     profile: str = "slim"
     width_mult: float | None = None
     limit: int = 0
-    tip_jitter_px: float = 10.0
+    tip_jitter_px: float = 16.0
     light_jitter_px: float = 8.0
     steps_per_epoch: int = 0
     command: str = ""
     overrides: dict[str, Any] = field(default_factory=dict)
+    init_from: str = ""
+    """Start from this checkpoint's weights (and spec) instead of a fresh network."""
 
 
 # ---------------------------------------------------------------------------------- the loop
@@ -137,6 +139,16 @@ def fit(
         "train_s": round(time.monotonic() - t0, 1),
         "history": history,
     }
+
+
+def _model(task: str, spec: Any, cfg: TrainConfig) -> nn.Module:
+    """A fresh network for ``spec``, or the weights of ``cfg.init_from`` (same kind) to go on training."""
+    model = checkpoint.build(task, spec)
+    if cfg.init_from:
+        loaded, _, _ = checkpoint.load(cfg.init_from)
+        model.load_state_dict(loaded.state_dict())
+        log.info("%s: starting from %s", task, cfg.init_from)
+    return model.to(cfg.device)
 
 
 # ---------------------------------------------------------------------------------- augmentation
@@ -301,7 +313,7 @@ def train_tip(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any
     xs, ps, bs = prepare("train")
     xv, pv, _ = prepare("val")
     full_scale = 640.0 / w
-    model = checkpoint.build("tip", spec).to(cfg.device)
+    model = _model("tip", spec, cfg)
     steps = _steps(cfg, len(xs))
     max_shift = 0.06 * w
 
@@ -359,7 +371,7 @@ def train_tip_fine(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str
     vcent = _around(va.points, jit, np.random.default_rng(cfg.seed + 1))
     xv, _, pv, _ = sub_crops(va, np.arange(len(va.images)), (size, size), vcent, np.zeros(len(vcent), bool))
     xv_t = to_batch(xv, cfg.device)
-    model = checkpoint.build("tip_fine", spec).to(cfg.device)
+    model = _model("tip_fine", spec, cfg)
     steps = _steps(cfg, len(tr.images))
 
     def batches(rng: np.random.Generator) -> Iterator[tuple]:
@@ -440,7 +452,7 @@ def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str,
         va, vsel, (h, w), centres(va, vsel, np.random.default_rng(cfg.seed + 1)), np.zeros(len(vsel), bool)
     )
     xv_t = to_batch(xv, cfg.device)
-    model = checkpoint.build("light", spec).to(cfg.device)
+    model = _model("light", spec, cfg)
     steps = _steps(cfg, len(tr.images))
 
     def batches(rng: np.random.Generator) -> Iterator[tuple]:
@@ -465,8 +477,8 @@ def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str,
     return model, fit(model, loss_fn, batches, validate, cfg, "light", steps)
 
 
-def _wrist_inputs(ws: WristSet, idx: np.ndarray, hw: list[int]) -> np.ndarray:
-    return np.stack([cv2.resize(ws.images[i], (hw[1], hw[0]), interpolation=cv2.INTER_AREA) for i in idx])
+def _wrist_inputs(ws: WristSet, idx: np.ndarray, spec: HeightSpec) -> np.ndarray:
+    return np.stack([wrist_input(ws.images[i], spec) for i in idx])
 
 
 def height_metrics(pred_mm: np.ndarray, truth_mm: np.ndarray, band_mm: float = 5.0) -> dict[str, float]:
@@ -496,8 +508,9 @@ def _regress(
     def batches(rng: np.random.Generator) -> Iterator[tuple]:
         for sel in _epoch_index(rng, len(x_tr), cfg.batch_size, steps):
             x = x_tr[sel]
-            if image:
-                x = photometric(x, rng, strength=0.25)
+            if image:  # sensor noise only: brightness carries height information, keep it
+                sigma = torch.from_numpy(rng.uniform(0, 1.0 / 255, (len(sel), 1, 1, 1)).astype(np.float32))
+                x = (x + sigma.to(x) * torch.randn_like(x)).clamp_(0.0, 1.0)
             yield x, t_tr[sel].to(cfg.device), weights[sel].to(cfg.device)
 
     def loss_fn(m: nn.Module, b: tuple) -> torch.Tensor:
@@ -517,9 +530,9 @@ def train_height(cfg: TrainConfig, spec: HeightSpec) -> tuple[nn.Module, dict[st
     """ResNet-50 on wrist frames resized to ``spec.input_hw`` (Huber loss, near-contact frames weighted ×3)."""
     tr, va = load_wrist(cfg.data_dir, "train"), load_wrist(cfg.data_dir, "val")
     idx = np.arange(len(tr)) if not cfg.limit else np.arange(min(cfg.limit, len(tr)))
-    x_tr = to_batch(_wrist_inputs(tr, idx, spec.input_hw), cfg.device)
-    x_va = to_batch(_wrist_inputs(va, np.arange(len(va)), spec.input_hw), cfg.device)
-    model = checkpoint.build("height", spec).to(cfg.device)
+    x_tr = to_batch(_wrist_inputs(tr, idx, spec), cfg.device)
+    x_va = to_batch(_wrist_inputs(va, np.arange(len(va)), spec), cfg.device)
+    model = _model("height", spec, cfg)
     hist = _regress(
         cfg, model, x_tr, tr.height_mm[idx], x_va, va.height_mm, spec.scale_mm, spec.offset_mm, "height", True
     )
@@ -535,7 +548,7 @@ def train_spectral(cfg: TrainConfig, spec: SpectralSpec) -> tuple[nn.Module, dic
     mean, std = s_tr.mean(axis=0), s_tr.std(axis=0) + 1e-6
     x_tr = torch.from_numpy((s_tr - mean) / std).unsqueeze(1).to(cfg.device)
     x_va = torch.from_numpy((resample(va.wavelength_nm, va.spectra, spec) - mean) / std).unsqueeze(1).to(cfg.device)
-    model = checkpoint.build("spectral", spec).to(cfg.device)
+    model = _model("spectral", spec, cfg)
     hist = _regress(
         cfg, model, x_tr, tr.height_mm, x_va, va.height_mm, spec.scale_mm, spec.offset_mm, "spectral", False
     )
@@ -574,6 +587,10 @@ def train(task: str, cfg: TrainConfig) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(max(1, cfg.num_threads))
     spec = default_spec(task, cfg)
+    if cfg.init_from:
+        _, spec, _ = checkpoint.load(cfg.init_from)
+        if not isinstance(spec, checkpoint.SPEC_TYPES[task]):
+            raise ConfigError(f"{cfg.init_from} is not a {task} checkpoint")
     model, report = TRAINERS[task](cfg, spec)
     norm = report.pop("norm", None)
     meta = {

@@ -81,11 +81,19 @@ def test_coarse_point_is_scaled_to_the_full_frame_without_refinement() -> None:
 
 
 def test_fine_stage_sets_the_point_in_its_full_resolution_crop() -> None:
-    pipe, nets = make((50.0, 30.0))
+    pipe, nets = make((50.0, 30.0), fine_xy=(33.25, 34.5))
     res = pipe.scene(frame())
-    # coarse point (200, 120) → 64 px crop from (168, 88); fine point (30.25, 20.5) in it
-    assert res.tip_px == pytest.approx((198.25, 108.5), abs=1e-3)
+    # coarse point (200, 120) → 64 px crop from (168, 88); fine point (33.25, 34.5) in it
+    assert res.tip_px == pytest.approx((201.25, 122.5), abs=1e-3)
     assert nets.tip_fine.inputs == [(64, 64)]
+
+
+def test_a_large_fine_correction_is_refined_once_more_around_the_new_point() -> None:
+    pipe, nets = make((50.0, 30.0), fine_xy=(50.0, 32.0))
+    res = pipe.scene(frame())
+    # first pass: (168 + 50, 88 + 32) = (218, 120), 18 px away; second crop from (186, 88)
+    assert res.tip_px == pytest.approx((236.0, 120.0), abs=1e-3)
+    assert len(nets.tip_fine.inputs) == 2
 
 
 def test_light_crop_sits_below_the_tip_and_the_centre_comes_back_in_frame_pixels() -> None:

@@ -19,7 +19,11 @@ def tiny(tmp_path_factory):
     return root
 
 
-SMALL = {"tip": {"input_hw": [48, 64]}, "light": {"crop_hw": [64, 64]}, "height": {"input_hw": [32, 32]}}
+SMALL = {
+    "tip": {"input_hw": [48, 64]},
+    "light": {"crop_hw": [64, 64]},
+    "height": {"input_hw": [32, 32], "crop_yxhw": []},
+}
 
 
 def _cfg(tiny, out, task="", **kw) -> TrainConfig:
