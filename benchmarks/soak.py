@@ -19,8 +19,9 @@ Reported (JSON):
   wall time, µs resolution), ``twist_to_robot`` (the twist's arrival → robot_io reporting it
   accepted, ``RobotState.last_cmd_seq``), ``end_to_end`` (feature stamp → accepted twist).
   Faults are included: the maxima are the faults' (a paused servo answers 1 s late);
-- ``memory``: RSS per service process (first and last sample of each pid, growth in MB and
-  MB/hour of the longest-lived pid);
+- ``memory``: RSS per service process: of the longest-lived pid, the RSS at start, after a
+  warm-up and at the end, the growth (MB, MB/hour) and the growth over the second half of the
+  samples (a step after one fault, e.g. the 10 000-message flood, versus a steady slope);
 - ``unhandled_exceptions``: tracebacks in the service logs, restarts the soak did not cause,
   scenario errors (goal: 0), and ``violations`` of the fault outcomes (tip not stopped within
   150 ms, motion resuming by itself);
@@ -145,7 +146,9 @@ class Soak:
             warm = [p for p in longest if p[0] - longest[0][0] >= self.cfg.memory_warmup_s] or longest[-1:]
             span_h = (warm[-1][0] - warm[0][0]) / 3600.0
             growth = warm[-1][1] - warm[0][1]
+            half = warm[len(warm) // 2:]
             out[service] = {"pids": len(pids), "start_mb": round(longest[0][1], 1),
+                            "growth_second_half_mb": round(half[-1][1] - half[0][1], 1),
                             "after_warmup_mb": round(warm[0][1], 1), "last_mb": round(warm[-1][1], 1),
                             "growth_mb": round(growth, 1), "span_s": round(span_h * 3600.0, 1),
                             "growth_mb_per_h": round(growth / span_h, 1) if span_h > 0 else None}
@@ -164,6 +167,9 @@ class Soak:
             mid = fs.mid_scan(line)
             record.update(self.inject(fault, line, mid.stamp_ns))
             self.fault_log.append(record)
+        if fault == "kill:servo":  # the restarted servo never knew the line: it ends here
+            self.scans["aborted"] += 1
+            return
         end = fs.wait_stage(line, ["done", "aborted"], 120.0)
         self.scans["done" if end.stage == "done" else "aborted"] += 1
 
@@ -331,8 +337,14 @@ class Soak:
         return out
 
 
+def quiet_client_decoder() -> None:
+    """The soak's client reads back the junk it sends itself: do not log each one."""
+    logging.getLogger(faults.CLIENT_LOG).setLevel(logging.ERROR)
+
+
 def run_soak(cfg: SoakConfig) -> dict[str, Any]:
     """Run the soak; the JSON-able result (module docstring)."""
+    quiet_client_decoder()
     return Soak(cfg).run()
 
 
@@ -347,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[])
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
+    quiet_client_decoder()
     cfg = load_soak_config(args.set)
     cfg.duration_s, cfg.fault_every_s, cfg.run_dir, cfg.seed = args.duration_s, args.fault_every_s, args.run_dir, \
         args.seed

@@ -62,6 +62,8 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 NETNS_SCRIPT = ROOT / "scripts" / "netns.sh"
+CLIENT_LOG = f"{__name__}.client"
+"""Logger of the fault client's own decoding (it reads back junk that fault tests send)."""
 STOPPED_M_S = 1e-4
 """Tip speed below which the arm counts as stopped (0.1 mm/s, the fault requirement)."""
 
@@ -394,7 +396,7 @@ class StateTrace:
     def __init__(self, inbox: Inbox) -> None:
         self.inbox = inbox
         self.samples: list[StateSample] = []
-        self.decoder = codec.DecodeCounter(log)
+        self.decoder = codec.DecodeCounter(logging.getLogger(CLIENT_LOG))
         self.resets = 0
         self._lock = threading.Lock()
 
@@ -735,7 +737,7 @@ class Series:
         self.inbox, self.cls = inbox, cls
         self.items: list[Any] = []
         self.arrivals: list[int] = []  # monotonic ns of each item's reception
-        self.decoder = codec.DecodeCounter(log)
+        self.decoder = codec.DecodeCounter(logging.getLogger(CLIENT_LOG))
 
     def pump(self, wait_s: float = 0.0) -> list[Any]:
         """Take what arrived (waiting up to ``wait_s`` for the first); returns the new items."""

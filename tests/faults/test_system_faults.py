@@ -41,6 +41,7 @@ KEYS = Keys()
 MS = 1_000_000
 S = 1_000_000_000
 STOP_BOUND_MS = 150.0  # the tip below 0.1 mm/s after the last valid command
+ESTOP_BOUND_MS = 100.0  # e-stop published -> latched in robot state: it must beat robot_io's 100 ms watchdog
 HOLD_BOUND_MS = 300.0  # servo's hold (hold_after_s = 0.2 s) + its held-command period + scheduling
 QUIET_S = 2.0  # robot time watched for motion resuming by itself
 DEEP_MM = -8.0  # the "too deep" target height (force limit test): servo's default tuning, used for an
@@ -396,7 +397,7 @@ def test_estop_mid_scan(ready, request, record_property):
     end = fs.wait_stage(line, ["aborted", "done"], 30.0)
     fs.trace.wait_robot_time(latched.stamp_ns + 300 * MS, 60.0)
     stop_ms = stop_latency_ms(fs.trace, latched.stamp_ns)
-    assert (latched.stamp_ns - t_sent) / MS <= 50.0 and stop_ms <= 10.0
+    assert (latched.stamp_ns - t_sent) / MS <= ESTOP_BOUND_MS and stop_ms <= 10.0
     assert end.stage == "aborted" and "e-stop" in end.reason
     fs.bus.publish(KEYS.estop, EStop(engage=False, reason="fault test release", source="pytest"), QoS.CONTROL)
     released = fs.trace.wait(lambda s: not s.estop, 30.0, "e-stop released")
