@@ -596,12 +596,23 @@ class NetNs:
     """Two network namespaces joined by a veth pair (``scripts/netns.sh``): ``drs-robot``
     (10.77.0.1) and ``drs-gpu`` (10.77.0.2). Needs root and ``ip netns``."""
 
+    suffix: str = ""
+    """Appended to the namespace and veth names (``DRS_NETNS_SUFFIX`` of the script, at most 5
+    characters): two runs on one machine then do not share a pair."""
     script: Path = NETNS_SCRIPT
-    robot: str = "drs-robot"
-    gpu: str = "drs-gpu"
     robot_ip: str = "10.77.0.1"
     gpu_ip: str = "10.77.0.2"
     events: list[tuple[float, str]] = field(default_factory=list)
+
+    @property
+    def robot(self) -> str:
+        """The robot host's namespace."""
+        return f"drs-robot{self.suffix}"
+
+    @property
+    def gpu(self) -> str:
+        """The GPU host's namespace."""
+        return f"drs-gpu{self.suffix}"
 
     @staticmethod
     def unavailable_reason() -> str:
@@ -621,7 +632,9 @@ class NetNs:
         return "" if tc.returncode == 0 else "`tc` unavailable"
 
     def _run(self, *args: str) -> None:
-        env = {**os.environ, "RATE": args[1]} if args[0] == "starve" and len(args) > 1 else None
+        env = {**os.environ, "DRS_NETNS_SUFFIX": self.suffix}
+        if args[0] == "starve" and len(args) > 1:
+            env["RATE"] = args[1]
         proc = subprocess.run(["bash", str(self.script), args[0]], capture_output=True, text=True, timeout=30,
                               env=env)
         self.events.append((time.monotonic(), " ".join(args)))
@@ -742,7 +755,7 @@ class Series:
     def pump(self, wait_s: float = 0.0) -> list[Any]:
         """Take what arrived (waiting up to ``wait_s`` for the first); returns the new items."""
         first = self.inbox.recv(timeout_s=wait_s) if wait_s > 0 else None
-        new = []
+        new: list[Any] = []
         for rx in ([first] if first is not None else []) + self.inbox.drain():
             msg = self.decoder.decode(rx.key, rx.payload, self.cls)
             if msg is not None:

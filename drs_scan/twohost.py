@@ -59,6 +59,9 @@ class TwoHostConfig:
     """What runs where (``drs twohost --set key=value``)."""
 
     run_dir: str = "runs/twohost"
+    netns_suffix: str = ""
+    """Appended to the namespace names (``drs-robot<suffix>``, ``drs-gpu<suffix>``; at most 5
+    characters): a test session uses its own pair."""
     perception: str = "oracle"
     """The program on the GPU host: ``oracle`` (truth-fed stand-in) or ``perception`` (the real
     networks; needs trained weights and robot_io's cameras on)."""
@@ -86,7 +89,7 @@ class TwoHostSystem:
 
     def __init__(self, cfg: TwoHostConfig, net: NetNs | None = None) -> None:
         self.cfg = cfg
-        self.net = net or NetNs()
+        self.net = net or NetNs(suffix=cfg.netns_suffix)
         self.run_dir = Path(cfg.run_dir).resolve()
         self.conf_path = self.run_dir / "supervisord.conf"
         self.sup: Any = None

@@ -65,6 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = fsub.add_parser("net", help="the two-namespace link (scripts/netns.sh; root)")
     p.add_argument("action", choices=["up", "down", "cut", "restore", "starve", "unstarve"])
     p.add_argument("--rate", default="100kbit", help="tc tbf rate for starve")
+    p.add_argument("--suffix", default="", help="namespace name suffix (drs-robot<suffix>, drs-gpu<suffix>)")
     p.set_defaults(func=cmd_net)
 
     twohost = sub.add_parser("twohost", help="the system on two hosts (network namespaces, explicit endpoints)")
@@ -166,7 +167,7 @@ def cmd_net(args: argparse.Namespace) -> int:
     """``drs fault net``."""
     from .. import faults
 
-    net = faults.NetNs()
+    net = faults.NetNs(suffix=args.suffix)
     reason = net.unavailable_reason()
     if reason:
         print(f"drs: {reason}", file=sys.stderr)

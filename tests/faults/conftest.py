@@ -7,7 +7,6 @@ a per-example deadline (the machine is shared, example times vary)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -31,11 +30,3 @@ def untrained_models(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from drs_scan.faults import write_untrained_models
 
     return write_untrained_models(tmp_path_factory.mktemp("untrained_models"))
-
-
-@pytest.fixture
-def run_dir(tmp_path: Path) -> Iterator[Path]:
-    """A run directory for a launched system."""
-    path = tmp_path / "run"
-    path.mkdir()
-    yield path

@@ -94,7 +94,8 @@ def body_of(msg: Any) -> dict[str, Any]:
 
 def pack(cls: type, body: dict[str, Any], *, schema: Any = None, version: Any = None) -> bytes:
     """msgpack bytes of ``body`` in the codec's envelope (schema and version overridable)."""
-    env = {"_schema": cls.SCHEMA if schema is None else schema, "_v": cls.VERSION if version is None else version}
+    name, ver = getattr(cls, "SCHEMA"), getattr(cls, "VERSION")  # noqa: B009 - wire types carry them
+    env = {"_schema": name if schema is None else schema, "_v": ver if version is None else version}
     return pack_any({**env, **body})
 
 

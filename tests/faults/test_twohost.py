@@ -9,6 +9,7 @@ robot clock; the assertions are here. Needs root and ``ip netns`` (skipped other
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import pytest
@@ -26,7 +27,8 @@ ABORT_BOUND_MS = 1000.0 + 100.0  # servo's abort_after_s (the 0.5 s requirement:
 
 @pytest.fixture(scope="module")
 def twohost(tmp_path_factory) -> Iterator[TwoHostSystem]:
-    system = TwoHostSystem(TwoHostConfig(run_dir=str(tmp_path_factory.mktemp("twohost") / "run")))
+    system = TwoHostSystem(TwoHostConfig(run_dir=str(tmp_path_factory.mktemp("twohost") / "run"),
+                                         netns_suffix=str(os.getpid() % 100_000)))
     system.up()
     try:
         yield system
