@@ -334,12 +334,24 @@ def _spectro_tick(svc, peer, spectra, clock) -> list[Spectrum]:
 SPECTRO_INPUTS = [("robot_state", EX[RobotState]), ("servo_status", EX[ServoStatus]), ("sim_truth", EX[SimTruth])]
 
 
+def far_surface_point(payload: bytes) -> bool:
+    """A decodable SimTruth whose surface point is beyond a metre: the known spectro crash of
+    :func:`test_spectro_survives_a_far_surface_point_in_sim_truth` (kept out of the general
+    property until it is fixed, so that the property keeps finding new failures)."""
+    try:
+        truth = codec.decode(payload, SimTruth)
+    except codec.DecodeError:
+        return False
+    return any(np.isfinite(v) and abs(v) > 1.0 for v in truth.surface_xy_m)
+
+
 @SHARED
 @given(which=st.sampled_from(SPECTRO_INPUTS), data=st.data())
 def test_spectro_inputs_survive_junk_and_spectra_stay_finite(spectro, which, data):
     svc, peer, spectra, clock = spectro[:4]
     attr, example = which
-    for payload in data.draw(junk_lists(example)):
+    junk = [p for p in data.draw(junk_lists(example)) if not far_surface_point(p)]
+    for payload in junk:
         before = svc.decoder.total
         peer.publish(getattr(KEYS, attr), payload)
         svc.poll_once(0.0)
@@ -368,6 +380,33 @@ def test_spectro_queryables_answer_every_malformed_request(spectro, command, jun
         svc._cmd_integration({"integration_time_us": svc.cfg.integration_time_us})
         svc.calibrate("dark", 2)
         svc.calibrate("white", 2)
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
+    "spectro dies on a SimTruth whose surface_xy_m is finite but huge (1e308, found by the property above): "
+    "the sim's spatial fields take cos() of it -> NaN reflectance -> the detector's Poisson draw raises "
+    "ValueError('lam value too large') out of SimSpectrometer.read_counts; SpectroService.acquire catches "
+    "only SpectrometerError, so poll_once raises and the process exits (the supervisor restarts it). "
+    "_on_truth checks contact height and force but not surface_xy_m. Fix in spectro: reject a surface "
+    "point outside the sample platform (or non-finite fields) in _on_truth, and turn numpy errors of the "
+    "sim into SpectrometerError."))
+def test_spectro_survives_a_far_surface_point_in_sim_truth(tmp_path):
+    cfg = SpectroConfig()
+    cfg.calibration.dir = str(tmp_path / "cal")
+    cfg.calibration.averages = 2
+    cfg.recording.enabled = False
+    hub = FakeHub()
+    bus, peer = FakeBus(hub), FakeBus(hub)
+    svc = spectro_bootstrap(cfg, bus=bus)
+    svc.start()
+    svc.calibrate("dark", 2)
+    svc.calibrate("white", 2)
+    t_ns = 2_000_000_000
+    peer.publish(KEYS.sim_truth, replace(EX[SimTruth], stamp_ns=t_ns, surface_xy_m=[1e308, 0.0]))
+    peer.publish(KEYS.robot_state, replace(EX[RobotState], stamp_ns=t_ns))
+    svc.poll_once(0.0)
+    svc.acquire(t_ns + 1)
+    svc.close()
 
 
 def test_spectro_recording_opens_after_the_fuzzing(spectro):
