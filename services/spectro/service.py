@@ -46,6 +46,9 @@ from .recording import RecordingError, SessionRecorder
 
 log = logging.getLogger(__name__)
 
+MAX_SURFACE_XY_M = 1.0
+"""A SimTruth surface point farther than this from its sample centre (m) is malformed."""
+
 #: Stage tag of spectra taken while robot_io reports the hand-held mode (manual scans).
 MANUAL_STAGE = "manual"
 #: Stage tag when no fresh servo status is known.
@@ -226,6 +229,9 @@ class SpectroService:
         # surface_xy_m may be NaN over nothing (no sample frame): the sim then ignores it
         if tr.stamp_ns < 0 or not _finite([tr.contact_height_mm, tr.contact_force_n]):
             self._invalid(key, "sim truth with negative stamp or non-finite contact values")
+            return
+        if any(abs(v) > MAX_SURFACE_XY_M for v in tr.surface_xy_m if v == v):  # v == v: not NaN
+            self._invalid(key, f"sim truth surface point {tr.surface_xy_m} is off the sample platform")
             return
         self._observe(tr.stamp_ns)
         self._truth = tr

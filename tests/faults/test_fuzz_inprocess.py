@@ -382,14 +382,8 @@ def test_spectro_queryables_answer_every_malformed_request(spectro, command, jun
         svc.calibrate("white", 2)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason=(
-    "spectro dies on a SimTruth whose surface_xy_m is finite but huge (1e308, found by the property above): "
-    "the sim's spatial fields take cos() of it -> NaN reflectance -> the detector's Poisson draw raises "
-    "ValueError('lam value too large') out of SimSpectrometer.read_counts; SpectroService.acquire catches "
-    "only SpectrometerError, so poll_once raises and the process exits (the supervisor restarts it). "
-    "_on_truth checks contact height and force but not surface_xy_m. Fix in spectro: reject a surface "
-    "point outside the sample platform (or non-finite fields) in _on_truth, and turn numpy errors of the "
-    "sim into SpectrometerError."))
+# Found by the property above: a finite but huge surface_xy_m (1e308) once killed spectro (NaN
+# reflectance -> ValueError in the Poisson draw). _on_truth now rejects (counts) such points.
 def test_spectro_survives_a_far_surface_point_in_sim_truth(tmp_path):
     cfg = SpectroConfig()
     cfg.calibration.dir = str(tmp_path / "cal")
@@ -406,6 +400,7 @@ def test_spectro_survives_a_far_surface_point_in_sim_truth(tmp_path):
     peer.publish(KEYS.robot_state, replace(EX[RobotState], stamp_ns=t_ns))
     svc.poll_once(0.0)
     svc.acquire(t_ns + 1)
+    assert svc.counters.invalid_inputs >= 1  # the far point was refused and counted, not fatal
     svc.close()
 
 
