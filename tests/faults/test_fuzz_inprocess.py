@@ -334,24 +334,12 @@ def _spectro_tick(svc, peer, spectra, clock) -> list[Spectrum]:
 SPECTRO_INPUTS = [("robot_state", EX[RobotState]), ("servo_status", EX[ServoStatus]), ("sim_truth", EX[SimTruth])]
 
 
-def far_surface_point(payload: bytes) -> bool:
-    """A decodable SimTruth whose surface point is beyond a metre: the known spectro crash of
-    :func:`test_spectro_survives_a_far_surface_point_in_sim_truth` (kept out of the general
-    property until it is fixed, so that the property keeps finding new failures)."""
-    try:
-        truth = codec.decode(payload, SimTruth)
-    except codec.DecodeError:
-        return False
-    return any(np.isfinite(v) and abs(v) > 1.0 for v in truth.surface_xy_m)
-
-
 @SHARED
 @given(which=st.sampled_from(SPECTRO_INPUTS), data=st.data())
 def test_spectro_inputs_survive_junk_and_spectra_stay_finite(spectro, which, data):
     svc, peer, spectra, clock = spectro[:4]
     attr, example = which
-    junk = [p for p in data.draw(junk_lists(example)) if not far_surface_point(p)]
-    for payload in junk:
+    for payload in data.draw(junk_lists(example)):
         before = svc.decoder.total
         peer.publish(getattr(KEYS, attr), payload)
         svc.poll_once(0.0)
