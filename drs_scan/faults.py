@@ -718,11 +718,13 @@ def write_untrained_models(models_dir: Path) -> Path:
 @dataclass
 class FaultSystemConfig:
     """The system the fault tests and the soak run: services as processes under supervisord on
-    free loopback ports; robot_io on the twin with its cameras off (no fault here is about
-    rendering) and the oracle as perception unless ``perception`` is chosen instead."""
+    free loopback ports; robot_io on the twin, by default with its cameras off and the oracle as
+    perception; with ``perception`` in ``services`` (and ``cameras``) the real perception service."""
 
     run_dir: str = "runs/faults"
     services: list[str] = field(default_factory=lambda: ["robot_io", "oracle", "servo", "spectro", "recorder"])
+    cameras: bool = False
+    """robot_io's cameras (the real perception needs them; the oracle does not)."""
     real_time_factor: float = 1.0
     truth_hz: float = 100.0
     robot_set: list[str] = field(default_factory=list)
@@ -785,9 +787,9 @@ class FaultSystem:
         self.cfg = cfg
         self.keys = Keys()
         ports = {s: _free_port() for s in launch.SERVICES}
-        extra = {"robot_io": _set_args(["backend=sim", "scene.enabled=false", "wrist.enabled=false",
-                                        f"real_time_factor={cfg.real_time_factor}", f"truth_hz={cfg.truth_hz}",
-                                        *cfg.robot_set]),
+        cameras = [] if cfg.cameras else ["scene.enabled=false", "wrist.enabled=false"]
+        extra = {"robot_io": _set_args(["backend=sim", *cameras, f"real_time_factor={cfg.real_time_factor}",
+                                        f"truth_hz={cfg.truth_hz}", *cfg.robot_set]),
                  "servo": _set_args(cfg.servo_set), "spectro": _set_args(cfg.spectro_set),
                  "oracle": _set_args(cfg.oracle_set), "perception": _set_args(cfg.perception_set)}
         self.lcfg = launch.LaunchConfig(run_dir=cfg.run_dir, services=list(cfg.services), ports=ports,

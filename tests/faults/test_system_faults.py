@@ -7,16 +7,16 @@ is scanning, injects one fault and measures the outcome **on the robot clock** f
 ``drs/robot/state``, servo status and the recordings:
 
 - the tip's speed falls below 0.1 mm/s within 150 ms of the last valid command;
-- servo aborts and retracts when perception is lost;
+- servo holds, then aborts and retracts, when perception's stream goes stale;
 - nothing resumes motion by itself after a reconnect or a restart;
 - the supervisor restarts a killed service and the system returns to idle;
 - every spectrum published before a kill is in the recording, and recordings always open;
 - no service crashes on malformed input.
 
-The perception process is the oracle (``drs_scan.oracle``): the real perception service runs
-with untrained weights (see ``test_fuzz_inprocess``) but cannot drive a scan until its networks
-are trained. Measured figures are attached to each test (``record_property``; see
-``docs/faults.md`` for how to collect them).
+The perception process here is the oracle (``drs_scan.oracle``): these faults are not about
+perception, and the twin runs without rendering. Killing and pausing perception itself uses the
+real perception service: ``test_perception_faults.py``. Measured figures are attached to each
+test (``record_property``; see ``docs/faults.md`` for how to collect them).
 """
 
 from __future__ import annotations
@@ -31,22 +31,29 @@ import pytest
 from common.bus import BusConfig, QoS, ZenohBus
 from common.keys import Keys
 from common.mcap_log import read_messages
-from common.schemas import EStop, Features, Request, RobotMode, Target
+from common.schemas import EStop, Request, RobotMode, Target
 from drs_scan import faults
-from drs_scan.faults import FaultSystem, FaultSystemConfig, StateTrace
+from drs_scan.faults import FaultSystem, FaultSystemConfig
 from services.spectro.recording import read_recording
+
+from .outcomes import (
+    ESTOP_BOUND_MS,
+    HOLD_BOUND_MS,
+    MEASURED,
+    MS,
+    QUIET_S,
+    STOP_BOUND_MS,
+    S,
+    assert_quiet,
+    make_ready,
+    record,
+    stop_latency_ms,
+)
 
 pytestmark = [pytest.mark.integration, pytest.mark.faults]
 KEYS = Keys()
-MS = 1_000_000
-S = 1_000_000_000
-STOP_BOUND_MS = 150.0  # the tip below 0.1 mm/s after the last valid command
-ESTOP_BOUND_MS = 100.0  # e-stop published -> latched in robot state: it must beat robot_io's 100 ms watchdog
-HOLD_BOUND_MS = 300.0  # servo's hold (hold_after_s = 0.2 s) + its held-command period + scheduling
-QUIET_S = 2.0  # robot time watched for motion resuming by itself
 DEEP_MM = -8.0  # the "too deep" target height (force limit test): servo's default tuning, used for an
 DEEP_SAMPLE = "too-deep"  # unknown sample id; k = 20 mm keeps height compensation's weight high
-MEASURED: dict[str, dict[str, float]] = {}
 
 
 @pytest.fixture(scope="module")
@@ -61,32 +68,7 @@ def fs(tmp_path_factory) -> Iterator[FaultSystem]:
 @pytest.fixture
 def ready(fs) -> FaultSystem:
     """The system back to a clean idle state before each fault (every program running)."""
-    fs.ensure_running()
-    fs.recover()
-    fs.wait_idle()
-    return fs
-
-
-def record(request, record_property, **values: float | None) -> None:
-    """Attach measurements to the test report and keep them for dependent checks."""
-    MEASURED.setdefault(request.node.name, {}).update({k: v for k, v in values.items() if v is not None})
-    for k, v in values.items():
-        record_property(k, v)
-
-
-def stop_latency_ms(trace: StateTrace, t_cmd_ns: int, until_ns: int | None = None) -> float:
-    """Robot time from ``t_cmd_ns`` to the tip staying below 0.1 mm/s (up to ``until_ns``, e.g.
-    a retract that follows; fails if it never does)."""
-    stopped = trace.stopped_at_ns(t_cmd_ns, until_ns)
-    assert stopped is not None, "the tip never stopped"
-    return (stopped - t_cmd_ns) / MS
-
-
-def assert_quiet(fs: FaultSystem, t0_ns: int, what: str, seconds: float = QUIET_S) -> None:
-    """No motion for ``seconds`` of robot time from ``t0_ns``: nothing resumed by itself."""
-    q = faults.quiet_metrics(fs, t0_ns, seconds)
-    assert q["max_speed_mm_s"] < 0.1 and q["moved_mm"] < 0.05, \
-        f"motion resumed by itself after {what}: {q['max_speed_mm_s']:.2f} mm/s, moved {q['moved_mm']:.3f} mm"
+    return make_ready(fs)
 
 
 def recordings_open(fs: FaultSystem) -> None:
@@ -157,63 +139,6 @@ def test_sigstop_servo_mid_scan_then_sigcont(ready, request, record_property):
 
 
 # ============================================================================ perception
-
-
-def _perception_loss(fs: FaultSystem, sig: int, pause_s: float) -> dict[str, float]:
-    """Kill or pause perception mid-scan; measure hold, stop, abort and retract (robot time from
-    the last fresh perception output, :func:`drs_scan.faults.loss_metrics`)."""
-    features = faults.Series(fs.bus.subscribe(KEYS.features, capacity=10_000), Features)
-    line = fs.start_line()
-    mid = fs.mid_scan(line)
-    name = fs.perception
-    pid = fs.signal(name, sig)
-    try:
-        end = fs.wait_stage(line, ["aborted", "done"], 60.0)
-        if sig == signal.SIGSTOP:
-            fs.trace.wait_robot_time(mid.stamp_ns + int(pause_s * S), 60.0)
-    finally:
-        if sig == signal.SIGSTOP:
-            fs.signal(name, signal.SIGCONT)
-    features.pump()
-    assert end.stage == "aborted" and "lost" in end.reason, end
-    m = faults.loss_metrics(fs, line, features, mid.stamp_ns - S)
-    m.pop("t_lost_ns")
-    m["pid"] = pid
-    return m
-
-
-def test_sigkill_perception_mid_scan(ready, request, record_property):
-    fs = ready
-    pid = fs.pid(fs.perception)
-    m = _perception_loss(fs, signal.SIGKILL, 0.0)
-    assert m["hold_after_lost_ms"] <= HOLD_BOUND_MS
-    assert m["stop_after_hold_ms"] <= STOP_BOUND_MS
-    assert m["retract_mm"] >= 15.0
-    new_pid = fs.wait_restarted(fs.perception, pid)
-    assert fs.servo_stage().stage == "aborted"
-    assert_quiet(fs, fs.trace.now_ns, "perception restarted")
-    record(request, record_property, **m, new_pid=new_pid)
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "servo aborts only after safety.abort_after_s = 1.0 s of stale features (it holds from 0.2 s) and does "
-    "not watch perception's liveliness token, so losing perception aborts and retracts ~1.0 s later, not "
-    "within 0.5 s. Fix in servo: abort_after_s <= 0.5 s, or abort when drs/alive/<perception> disappears "
-    "(note the oracle's token is alive/oracle)."))
-def test_perception_loss_aborts_and_retracts_within_half_a_second():
-    measured = MEASURED.get("test_sigkill_perception_mid_scan")
-    if not measured:
-        pytest.skip("needs test_sigkill_perception_mid_scan's measurement")
-    assert measured["abort_retract_after_lost_ms"] <= 500.0
-
-
-def test_sigstop_perception_mid_scan_then_sigcont(ready, request, record_property):
-    fs = ready
-    m = _perception_loss(fs, signal.SIGSTOP, 1.5)
-    assert m["hold_after_lost_ms"] <= HOLD_BOUND_MS and m["stop_after_hold_ms"] <= STOP_BOUND_MS
-    assert fs.servo_stage().stage == "aborted"
-    assert_quiet(fs, fs.trace.now_ns, "perception resumed from SIGSTOP")
-    record(request, record_property, **m)
 
 
 def test_stale_perception_stream_holds(ready, request, record_property):
