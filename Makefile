@@ -1,6 +1,9 @@
 # The two commands of the README: `make demo` (the main job on the digital twin) and `make test`.
 # Both run scripts/setup.sh first, so they work on a fresh machine.
-.PHONY: setup demo test lint bench
+.PHONY: setup demo test test-faults lint bench
+# Process-level fault tests (services killed/stopped mid-scan, two hosts in network namespaces):
+# timing-sensitive on a loaded 2-core machine, run on their own with `make test-faults`.
+SYSTEM_FAULTS := tests/faults/test_system_faults.py tests/faults/test_twohost.py tests/faults/test_perception_faults.py
 export MUJOCO_GL ?= egl
 VENV := .venv/bin
 
@@ -11,7 +14,10 @@ demo: setup
 	$(VENV)/drs demo --scripted --out runs/demo
 
 test: setup
-	$(VENV)/python -m pytest -q
+	$(VENV)/python -m pytest -q $(foreach f,$(SYSTEM_FAULTS),--ignore=$(f))
+
+test-faults: setup
+	$(VENV)/python -m pytest -q $(wildcard $(SYSTEM_FAULTS))
 
 lint: setup
 	$(VENV)/ruff check common services drs_scan tests benchmarks
