@@ -23,9 +23,9 @@ jacobian:
     look_at_m: [0.6, 0.0, 0.13]
     depth_m: 0.0
 ibvs:
-  gain_zero_per_s: 3.0
-  gain_inf_per_s: 1.2
-  gain_slope_per_s_px: 0.05
+  gain_zero_per_s: 8.0
+  gain_inf_per_s: 1.5
+  gain_slope_per_s_px: 0.5
   ki_per_s2: 0.0
   kd: 0.0
   integral_limit_m: 0.01
@@ -66,24 +66,23 @@ mixer:
   descent_gain_per_s: 1.5
   height_compensation: true
 stages:
-  approach_tol_px: 2.0
+  approach_tol_px: 1.0
   height_band_mm: 0.5
   dwell_s: 0.3
   settle_filter_s: 0.1
   approach_timeout_s: 30.0
-  scan_gain_scale: 1.0
-  scan_along_gain: 1.0
-  scan_lead_soft_px: 6.0
-  scan_lead_max_px: 15.0
+  scan_gain_scale: 0.5
+  scan_along_gain: 0.3
+  scan_lead_px: 0.0
   scan_abort_err_px: 60.0
   scan_speed_kp: 0.5
   scan_speed_ki_per_s: 0.5
   scan_speed_filter_s: 0.3
   scan_speed_3d: true
   scan_speed_warmup_s: 0.5
-  scan_rate_min_scale: 0.3
-  scan_rate_max_scale: 3.0
-  end_tol_px: 3.0
+  scan_ff_min_scale: 0.3
+  scan_ff_max_scale: 3.0
+  end_tol_px: 1.5
   end_timeout_s: 3.0
   scan_stall_s: 5.0
   max_press_mm: 5.0

@@ -210,7 +210,7 @@ def plan_trials(sample_id: str, centre_xy_m: Iterable[float], cfg: TrialConfig) 
             pose = start + rng.uniform(-lat, lat, 2)
             if np.all(np.abs(pose) <= pose_half):
                 break
-        height = float(rng.uniform(*cfg.start_height_mm))
+        height = float(rng.uniform(cfg.start_height_mm[0], cfg.start_height_mm[1]))
         plans.append(TrialPlan(i, sample_id, f"{sample_id}-s{cfg.seed}-{i:03d}",
                                (cx + float(start[0]), cy + float(start[1])), (cx + float(end[0]), cy + float(end[1])),
                                (cx + float(pose[0]), cy + float(pose[1])), height))
@@ -275,7 +275,7 @@ class TrialRunner:
     def _decode_all(self, inbox: Inbox, cls: type, wait_s: float = 0.0) -> list[Any]:
         """Every message waiting in ``inbox`` (after waiting up to ``wait_s`` wall for the first)."""
         first = inbox.recv(timeout_s=wait_s) if wait_s > 0 else None
-        out = []
+        out: list[Any] = []
         for item in ([first] if first is not None else []) + inbox.drain():
             msg = self.client.decoder.decode(item.key, item.payload, cls)
             if msg is not None:

@@ -55,8 +55,13 @@ class TwinSystem:
     oracle_set: list[str] = field(default_factory=list)
     ready_timeout_s: float = 120.0
     robot_nice: int = 10
-    """Niceness added to robot_io: when the machine is short of CPU the simulated world (robot
-    time) slows down first, not servo and perception, which the twin's robot clock allows."""
+    """Niceness added to robot_io's control-loop thread: when the machine is short of CPU the
+    simulated world (robot time) slows down first, not servo and perception, which the twin's
+    robot clock allows (its bus threads keep their priority, so twists still arrive on time)."""
+    control_nice: int = -5
+    """Niceness added to every thread of servo and the oracle: small, latency-bound processes
+    (a few % of a core each), so a busy machine does not starve them of the next time slice.
+    Negative values need the privilege to raise priority; without it they are skipped."""
 
     def robot_args(self) -> list[str]:
         """robot_io's overrides: sim backend, cameras off, pacing, truth rate, liveliness."""
@@ -93,7 +98,10 @@ def twin_system(spec: TwinSystem) -> Iterator[Any]:
         oracle = subprocess.Popen(cmd, env=env, stdout=oracle_log, stderr=subprocess.STDOUT)
         try:
             sup = launch.up(lcfg)
-            _renice(sup, "robot_io", spec.robot_nice)
+            _renice(_pid_of(sup, "robot_io"), spec.robot_nice, all_threads=False)
+            if spec.servo:
+                _renice(_pid_of(sup, "servo"), spec.control_nice, all_threads=True)
+            _renice(oracle.pid, spec.control_nice, all_threads=True)
             with ZenohBus(launch.client_bus_config(lcfg)) as bus:
                 launch.wait_alive(bus, Keys(), ["oracle"], spec.ready_timeout_s)
             log.info("twin system up in %s (oracle pid %d)", spec.run_dir, oracle.pid)
@@ -112,16 +120,27 @@ def twin_system(spec: TwinSystem) -> Iterator[Any]:
                 launch.Supervisor(lcfg).shutdown()
 
 
-def _renice(sup: Any, program: str, increment: int) -> None:
-    """Lower the CPU priority of one supervised program (a child of this launch)."""
-    if increment <= 0:
+def _pid_of(sup: Any, program: str) -> int | None:
+    """The pid of a supervised program (None if supervisorctl does not give one)."""
+    out = sup.ctl("pid", program).stdout.strip()
+    return int(out) if out.isdigit() else None
+
+
+def _renice(pid: int | None, increment: int, all_threads: bool) -> None:
+    """Change the niceness of a process we launched: its main thread, or all its threads."""
+    if pid is None or increment == 0:
         return
-    out = sup.ctl("pid", program)
     try:
-        pid = int(out.stdout.strip())
-        os.setpriority(os.PRIO_PROCESS, pid, os.getpriority(os.PRIO_PROCESS, pid) + increment)
-    except (ValueError, OSError) as exc:
-        log.warning("could not renice %s (%r): %s", program, out.stdout.strip(), exc)
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")] if all_threads else [pid]
+    except OSError as exc:
+        log.warning("could not list the threads of pid %d: %s", pid, exc)
+        return
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+        except OSError as exc:  # no privilege to raise priority, or the thread ended
+            log.warning("could not renice thread %d of pid %d by %+d: %s", tid, pid, increment, exc)
+            return
 
 
 def _system_from_args(args: argparse.Namespace, servo: bool) -> TwinSystem:
@@ -211,7 +230,29 @@ def _fmt(x: Any, digits: int = 2) -> str:
     return "–" if x is None or x != x else f"{x:.{digits}f}"
 
 
-def report_row(name: str, a: dict[str, Any]) -> str:
+def clean_speed(series_npz: Path, rows: list[dict[str, Any]]) -> tuple[float, float, int]:
+    """Scan speed (mm/s) mean and std pooled over the trials in which robot_io's watchdog never
+    tripped (servo or the bus kept up with the robot clock), and how many trials those are."""
+    import numpy as np
+
+    from ..metrics import window_speeds_mm_s
+
+    z = np.load(series_npz)
+    speeds = []
+    for r in rows:
+        if r.get("watchdog_s", 0) > 0:
+            continue
+        lid = r["line_id"]
+        scan = z[f"{lid}/stage"] == "scan"
+        if scan.sum() > 2:
+            speeds.append(window_speeds_mm_s(z[f"{lid}/t_s"][scan], z[f"{lid}/tip_pos_m"][scan]))
+    if not speeds:
+        return float("nan"), float("nan"), 0
+    cat = np.concatenate(speeds)
+    return float(cat.mean()), float(cat.std()), len(speeds)
+
+
+def report_row(name: str, a: dict[str, Any], clean: tuple[float, float, int] | None = None) -> str:
     """One markdown table row of a campaign summary (:func:`drs_scan.trials.summary`)."""
     wd = sum(1 for r in a.get("rows", []) if r.get("watchdog_s", 0) > 0)
     cells = [name, f"{round(a['success_rate'] * a['trials'])}/{a['trials']}",
@@ -221,12 +262,14 @@ def report_row(name: str, a: dict[str, Any]) -> str:
              f"{_fmt(a['track_err_px']['tip']['mean'])} / {_fmt(a['track_err_px']['tip']['p90'])}",
              f"{_fmt(a['track_err_px']['light']['mean'])} / {_fmt(a['track_err_px']['light']['p90'])}",
              f"{_fmt(a['speed_mm_s']['mean'])} / {_fmt(a['speed_mm_s']['std'])}", str(wd)]
+    if clean is not None:
+        cells.append(f"{_fmt(clean[0])} / {_fmt(clean[1])} ({clean[2]})")
     return "| " + " | ".join(cells) + " |"
 
 
 REPORT_HEADER = ("| run | success | approach s median / p90 | end px median / max | height err mm median / max "
-                 "| tip px mean / p90 | light px mean / p90 | speed mm/s mean / std | watchdog trials |\n"
-                 "|---|---|---|---|---|---|---|---|---|")
+                 "| tip px mean / p90 | light px mean / p90 | speed mm/s mean / std | watchdog trials "
+                 "| speed without watchdog trials (n) |\n|---|---|---|---|---|---|---|---|---|---|")
 
 
 def kmeans_switches(series_npz: str | Path, model: str | Path) -> dict[str, Any]:
@@ -266,10 +309,11 @@ def cmd_twin_report(args: argparse.Namespace) -> int:
     for path in args.summaries:
         res = json.loads(Path(path).read_text())
         name = args.names.pop(0) if args.names else _run_name(path)
-        print(report_row(name, res["all"]))
+        series = Path(path).parent / "series.npz"
+        print(report_row(name, res["all"], clean_speed(series, res["all"]["rows"])))
         if args.per_sample:
             for sample, a in res["samples"].items():
-                print(report_row(f"{name}: {sample}", a))
+                print(report_row(f"{name}: {sample}", a, clean_speed(series, a["rows"])))
     for path in args.summaries:
         res = json.loads(Path(path).read_text())
         for r in res["all"]["rows"]:

@@ -166,10 +166,11 @@ def cmd_fit(args: argparse.Namespace) -> int:
     train, test = data.split(args.holdout, args.seed)
     est = fit_estimator(args.method, train.s, train.s_dot, train.v, train.x, n_clusters=args.clusters,
                         temperature=args.temperature, blend=args.blend, seed=args.seed,
-                        light_model=args.light_model, rank=args.lls_rank)
+                        light_model=args.light_model, rank=args.lls_rank, fit=args.lls_fit)
     result = {"method": args.method, "data": str(args.data), "train": evaluate(est, train),
               "heldout": evaluate(est, test) if len(test) else None, "clusters": args.clusters,
               "temperature": args.temperature, "blend": args.blend, "lls_rank": args.lls_rank,
+              "lls_fit": args.lls_fit,
               "command": "drs " + " ".join(sys.argv[1:])}
     path = save_estimator(est, args.out, meta={"data": args.data, "heldout": json.dumps(result["heldout"])})
     Path(str(path) + ".json").write_text(json.dumps(result, indent=2) + "\n")
@@ -183,7 +184,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from services.servo.jacobian.dataset import JacobianData, evaluate
 
     est = load_estimator(args.model)
-    print(json.dumps({"model": args.model, "method": est.method, **evaluate(est, JacobianData.load(args.data))}))
+    data = JacobianData.load(args.data)
+    out = {"model": args.model, "method": est.method, **evaluate(est, data)}
+    if args.vs_camera:
+        from common.config import load_config
+        from common.service import DEPLOY_DIR
+        from services.servo.config import ServoConfig
+        from services.servo.jacobian.dataset import compare_inverse
+        from services.servo.service import configured_camera_estimator
+
+        cam = configured_camera_estimator(load_config(ServoConfig, DEPLOY_DIR / "servo.yaml").jacobian)
+        out["vs_configured_camera"] = compare_inverse(est, cam, data)
+    print(json.dumps(out))
     return 0
 
 
@@ -302,7 +314,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--clusters", type=int, default=8)
     f.add_argument("--temperature", type=float, default=1.0, help="GMM-LLS softmax temperature (seed: 1)")
     f.add_argument("--blend", choices=("softmax", "posterior"), default="softmax")
-    f.add_argument("--lls-rank", type=int, choices=(3, 4), default=3)
+    f.add_argument("--lls-rank", type=int, choices=(3, 4), default=3, help="rank of an inverse LLS fit")
+    f.add_argument("--lls-fit", choices=("forward", "inverse"), default="forward",
+                   help="forward: fit ṡ ≈ J v and pseudo-invert (unbiased); inverse: v ≈ X ṡ (the seed's)")
     f.add_argument("--light-model", choices=("surface", "rigid"), default="surface")
     f.add_argument("--holdout", type=float, default=0.2, help="fraction of episodes held out")
     f.add_argument("--seed", type=int, default=0)
@@ -310,6 +324,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e = jsub.add_parser("eval", help="prediction metrics of a model on a data file")
     e.add_argument("--model", required=True)
     e.add_argument("--data", required=True)
+    e.add_argument("--vs-camera", action="store_true",
+                   help="also compare J⁺ with the analytic model of the configured (exact) camera")
     e.set_defaults(func=cmd_eval)
 
     b = add_bench(sub, "servo", "closed loop on the fake plant for each Jacobian estimator", cmd_bench)

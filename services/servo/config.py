@@ -58,9 +58,9 @@ class IbvsConfig:
     zero error, ``linf`` far away, ``slope0`` the slope at zero. ``ki_per_s2``/``kd`` add the
     integral/derivative terms of the visual-servo PID (on the Cartesian error ``J⁺ e``)."""
 
-    gain_zero_per_s: float = 3.0
-    gain_inf_per_s: float = 1.2
-    gain_slope_per_s_px: float = 0.05
+    gain_zero_per_s: float = 8.0
+    gain_inf_per_s: float = 1.5
+    gain_slope_per_s_px: float = 0.5
     ki_per_s2: float = 0.0
     kd: float = 0.0
     integral_limit_m: float = 0.01
@@ -137,29 +137,29 @@ class StageConfig:
     """Stage machine. Approach ends when both features are within ``approach_tol_px`` of the
     line start and ``|h - h*| <= height_band_mm`` for ``dwell_s``; the feature error of that
     check is low-passed over ``settle_filter_s`` (noise of single frames does not reset the
-    dwell). The scan moves the image target along the line so the tip moves at the
-    target's ``speed_mm_s``."""
+    dwell). In the scan a feed-forward moves the tip along the line at the target's
+    ``speed_mm_s`` (a speed loop scales it) and the image target rides with the tip's progress.
+    """
 
-    approach_tol_px: float = 2.0
+    approach_tol_px: float = 1.0
     height_band_mm: float = 0.5
     dwell_s: float = 0.3
     settle_filter_s: float = 0.1  # low-pass (robot time) on the feature error for the settle check
     approach_timeout_s: float = 30.0
-    scan_gain_scale: float = 1.0  # visual-servo feedback gain during the scan, relative to the approach
-    scan_along_gain: float = 1.0  # weight of the along-line (Cartesian) part of that feedback
-    scan_lead_soft_px: float = 6.0  # the target slows down when the tip lags more than this
-    scan_lead_max_px: float = 15.0  # ... and stops when it lags this much
+    scan_gain_scale: float = 0.5  # visual-servo feedback gain during the scan, relative to the approach
+    scan_along_gain: float = 0.3  # weight of the along-line (Cartesian) part of that feedback
+    scan_lead_px: float = 0.0  # the image target leads the tip's progress along the line by this
     scan_abort_err_px: float = 60.0  # tracking error that aborts a scan
-    scan_speed_kp: float = 0.5  # speed loop on the target's advance (per unit relative error)
+    scan_speed_kp: float = 0.5  # speed loop on the feed-forward's scale (per unit relative error)
     scan_speed_ki_per_s: float = 0.5
     scan_speed_filter_s: float = 0.3  # low-pass on the measured tip speed
     scan_speed_3d: bool = True  # the speed loop measures the 3-D tip speed (else horizontal only)
     scan_speed_warmup_s: float = 0.5  # feed-forward only for this long after the scan starts
-    scan_rate_min_scale: float = 0.3
-    scan_rate_max_scale: float = 3.0
-    end_tol_px: float = 3.0
-    end_timeout_s: float = 3.0
-    scan_stall_s: float = 5.0  # abort when the image target could not advance for this long
+    scan_ff_min_scale: float = 0.3
+    scan_ff_max_scale: float = 3.0
+    end_tol_px: float = 1.5  # the scan is complete when the tip is this close to the line's end
+    end_timeout_s: float = 3.0  # ... or this long after its progress reached the end
+    scan_stall_s: float = 5.0  # abort when the tip's progress along the line stops for this long
     max_press_mm: float = 5.0  # abort when h < h* - this
     retract_mm: float = 20.0
     retract_speed_m_s: float = 0.01

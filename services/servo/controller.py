@@ -64,16 +64,17 @@ class Line:
 
 @dataclass
 class ScanState:
-    """Progress of the scan: arc length of the image target along the line (px), the speed-loop
-    integral, the filtered measured tip speed (m/s), and when the end was reached."""
+    """Progress of the scan: how far the tip has come along the line (px, never decreasing), the
+    speed loop (integral, filtered measured tip speed in m/s, feed-forward scale), and when the
+    progress last advanced and the end was reached (robot time)."""
 
     sigma_px: float = 0.0
     speed_integral: float = 0.0
     speed_m_s: float | None = None  # starts at the set speed (no wind-up while the tip accelerates)
+    scale: float = 1.0
     end_since_ns: int | None = None
-    rate_px_s: float = 0.0
-    advanced_ns: int | None = None  # last robot time the target moved at > 10 % of its nominal rate
-    nominal_px_s: float = 0.0
+    advanced_ns: int | None = None  # last robot time the progress grew by 1 px
+    advanced_px: float = 0.0  # the progress then
 
 
 class ServoController:
@@ -313,7 +314,7 @@ class ServoController:
         j_inv = self.estimator.inverse(s)
         if not np.all(np.isfinite(j_inv)):
             raise DrsError("inverse Jacobian is not finite")
-        target, rate_px_s = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, 0.0)
+        target, ff = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, np.zeros(3))
         e = feature_error(s, target)
         self._error = e
         a_vs = self._scan_feedback(self.ibvs.action(j_inv, e, dt), j_inv)
@@ -325,10 +326,7 @@ class ServoController:
         else:  # the seed's ablation: visual servo alone
             a_hc, beta = np.zeros(3), 1.0
         self._beta = beta
-        v = mix(a_vs, a_hc, beta)
-        if rate_px_s > 0:
-            ff = feedforward(j_inv, self.line.direction * rate_px_s)
-            v = v + np.array([ff[0], ff[1], 0.0])  # along the surface; height comp. owns z
+        v = mix(a_vs, a_hc, beta) + ff  # the feed-forward is horizontal: height compensation owns z
         v = final_limit(limit_descent(v, d, self.cfg.mixer), self.cfg.ibvs.max_speed_m_s)
         self._filter_error(e, dt)
         before = self.stage
@@ -365,42 +363,44 @@ class ServoController:
             out -= (1.0 - c.scan_along_gain) * float(out @ u) * u
         return out
 
-    def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, float]:
-        """Advance the image target along the line so the tip moves at the set speed."""
+    def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The scan's image target and feed-forward velocity (m/s, world).
+
+        The tip is driven along the line by a Cartesian feed-forward: the horizontal direction
+        in which the tip must move for its image to move along the line (``J⁺ [d; d]``,
+        normalised), at the set speed times the speed loop's scale (a PI on the measured tip
+        speed, ``RobotState.tip_vel_m_s``, low-passed; feed-forward only during the warm-up).
+        The image target rides with the tip: it is the line point at the tip's progress (the
+        projection of the mean of tip and light onto the line, never decreasing) plus
+        ``scan_lead_px``, so the visual servo mostly corrects the error across the line. The
+        speed therefore does not depend on the scale of ``J⁺``, only its direction."""
         assert self.line is not None and self.robot is not None
         c = self.cfg.stages
         sc = self._scan
         line = self.line
         v_set = line.speed_mm_s / 1000.0
+        u = feedforward(j_inv, line.direction)
+        u[2] = 0.0
+        norm = float(np.linalg.norm(u))
+        if norm <= 1e-9:
+            raise DrsError("inverse Jacobian gives no motion along the line")
         vel = np.asarray(self.robot.tip_vel_m_s, float)
         meas = float(np.linalg.norm(vel[:3] if c.scan_speed_3d else vel[:2])) if vel.size >= 3 else 0.0
         if sc.speed_m_s is None:
             sc.speed_m_s = v_set
         a = dt / (c.scan_speed_filter_s + dt) if dt > 0 else 0.0
         sc.speed_m_s += a * (meas - sc.speed_m_s)
-        # metres per pixel of target motion along the line, from the current J⁺
-        m_per_px = float(np.linalg.norm(feedforward(j_inv, line.direction)[:2]))
-        if m_per_px <= 1e-9:
-            raise DrsError("inverse Jacobian gives no motion along the line")
-        lo, hi = c.scan_rate_min_scale, c.scan_rate_max_scale
-        if age_s(self.now_ns(), self._stage_since_ns) < c.scan_speed_warmup_s:
-            scale = 1.0  # feed-forward only while the tip accelerates (no wind-up of the speed loop)
-        else:
+        lo, hi = c.scan_ff_min_scale, c.scan_ff_max_scale
+        if age_s(self.now_ns(), self._stage_since_ns) >= c.scan_speed_warmup_s:
             rel_err = (v_set - sc.speed_m_s) / v_set
             sc.speed_integral = float(np.clip(sc.speed_integral + rel_err * dt * c.scan_speed_ki_per_s,
                                               lo - 1, hi - 1))
-            scale = float(np.clip(1.0 + c.scan_speed_kp * rel_err + sc.speed_integral, lo, hi))
-        e = feature_error(s, line.point(sc.sigma_px))
-        lag = max(float(np.linalg.norm(e[:2])), float(np.linalg.norm(e[2:])))
-        span = max(c.scan_lead_max_px - c.scan_lead_soft_px, 1e-6)
-        lead = float(np.clip(1.0 - (lag - c.scan_lead_soft_px) / span, 0.0, 1.0))
-        sc.nominal_px_s = v_set / m_per_px
-        rate = sc.nominal_px_s * scale * lead
-        if sc.sigma_px >= line.length_px:
-            rate = 0.0
-        sc.sigma_px = min(line.length_px, sc.sigma_px + rate * dt)
-        sc.rate_px_s = rate
-        return line.point(sc.sigma_px), rate
+            sc.scale = float(np.clip(1.0 + c.scan_speed_kp * rel_err + sc.speed_integral, lo, hi))
+        proj = float(((s[:2] + s[2:]) / 2 - line.start) @ line.direction)
+        sc.sigma_px = float(np.clip(max(sc.sigma_px, proj), 0.0, line.length_px))
+        moving = sc.sigma_px < line.length_px
+        ff = u / norm * (v_set * sc.scale) if moving else np.zeros(3)
+        return line.point(min(line.length_px, sc.sigma_px + c.scan_lead_px)), ff
 
     def _check_progress(self, e: np.ndarray, d_mm: float, tune: SampleTuning) -> None:
         """Stage transitions and in-stage safety after a control step."""
@@ -429,18 +429,20 @@ class ServoController:
         if max(err_tip, err_light) > c.scan_abort_err_px:
             self.abort(f"scan tracking error {max(err_tip, err_light):.1f} px")
             return
-        if sc.rate_px_s > 0.1 * sc.nominal_px_s or sc.advanced_ns is None:
-            sc.advanced_ns = now
+        if sc.advanced_ns is None or sc.sigma_px >= sc.advanced_px + 1.0:
+            sc.advanced_ns, sc.advanced_px = now, sc.sigma_px
         if sc.end_since_ns is None and age_s(now, sc.advanced_ns) > c.scan_stall_s:
             self.abort(f"scan stalled for {age_s(now, sc.advanced_ns):.1f} s (tip not following)")
+            return
+        end_err = float(np.linalg.norm(np.asarray(self.features.tip_px) - self.line.end)) if self.features else 1e9
+        if end_err <= c.end_tol_px:
+            self._finish("scan complete")
             return
         if sc.sigma_px >= self.line.length_px:
             if sc.end_since_ns is None:
                 sc.end_since_ns = now
-            if err_tip <= c.end_tol_px:
-                self._finish("scan complete")
-            elif age_s(now, sc.end_since_ns) > c.end_timeout_s:
-                self._finish(f"scan complete (end error {err_tip:.1f} px)")
+            if age_s(now, sc.end_since_ns) > c.end_timeout_s:
+                self._finish(f"scan complete (end error {end_err:.1f} px)")
 
     def _retract(self) -> np.ndarray | None:
         c = self.cfg.stages

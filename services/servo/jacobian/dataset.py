@@ -185,3 +185,23 @@ def evaluate(est: Any, data: JacobianData) -> dict[str, float]:
     cos = (pred * data.v).sum(1) / np.maximum(np.linalg.norm(pred, axis=1) * np.linalg.norm(data.v, axis=1), 1e-12)
     return {"n": float(len(data)), "rmse_mm_s": rmse * 1000.0, "r2": 1.0 - rmse**2 / max(var, 1e-18),
             "cos_mean": float(cos.mean())}
+
+
+def compare_inverse(est: Any, reference: Any, data: JacobianData, max_states: int = 500) -> dict[str, Any]:
+    """How close ``est``'s ``J⁺`` is to a reference model's (e.g. the exact camera) at the
+    states of ``data``: relative Frobenius error of ``J⁺`` (median, p90) and the eigenvalues of
+    the symmetric part of ``J⁺_est J_ref`` (1 = exact; below 1 = a weaker loop gain in some
+    direction; negative = a direction servoing would push the wrong way). ``reference`` needs
+    ``jacobian(s)`` (the forward (4, 3) model), as :class:`~.analytic.AnalyticJacobian` has."""
+    idx = np.linspace(0, len(data) - 1, min(max_states, len(data))).astype(int)
+    rel, eig = [], []
+    for i in idx:
+        s = data.s[i]
+        ref_inv = reference.inverse(s)
+        x = est.inverse(s)
+        rel.append(float(np.linalg.norm(x - ref_inv) / np.linalg.norm(ref_inv)))
+        p = x @ reference.jacobian(s)
+        eig.append(np.sort(np.linalg.eigvalsh((p + p.T) / 2)))
+    e = np.asarray(eig)
+    return {"rel_err_median": float(np.median(rel)), "rel_err_p90": float(np.percentile(rel, 90)),
+            "gain_eig_min": float(e[:, 0].min()), "gain_eig_median": [float(v) for v in np.median(e, 0)]}

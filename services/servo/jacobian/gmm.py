@@ -86,7 +86,7 @@ class GmmLls:
     @classmethod
     def fit(cls, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, *, n_clusters: int = 8,
             temperature: float = 1.0, blend: str = "softmax", seed: int = 0,
-            reg_covar_px2: float = 1.0, rank: int = 3, fit: str = "inverse") -> GmmLls:
+            reg_covar_px2: float = 1.0, rank: int = 3, fit: str = "forward") -> GmmLls:
         """EM on ``s`` (N, 4), then one responsibility-weighted LLS per component: of
         ``v ≈ X_k ṡ`` (``fit="inverse"``, the seed's) or of ``ṡ ≈ J_k v`` with ``X_k = pinv(J_k)``
         (``fit="forward"``, see :func:`~.base.weighted_forward_lls`)."""

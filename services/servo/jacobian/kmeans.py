@@ -22,7 +22,7 @@ class KMeansLls:
 
     @classmethod
     def fit(cls, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, *, n_clusters: int = 8,
-            seed: int = 0, rank: int = 3, fit: str = "inverse") -> KMeansLls:
+            seed: int = 0, rank: int = 3, fit: str = "forward") -> KMeansLls:
         """k-means on ``s`` (N, 4), then one LLS per cluster (``fit`` as :meth:`GmmLls.fit`)."""
         from sklearn.cluster import KMeans
 

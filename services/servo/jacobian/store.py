@@ -21,7 +21,7 @@ _CLASSES: dict[str, Any] = {"gmm-lls": GmmLls, "kmeans-lls": KMeansLls, "analyti
 
 def fit_estimator(method: str, s: np.ndarray, s_dot: np.ndarray, v: np.ndarray, tip_pos_m: np.ndarray,
                   *, n_clusters: int = 8, temperature: float = 1.0, blend: str = "softmax", seed: int = 0,
-                  light_model: str = "surface", rank: int = 3, fit: str = "inverse") -> InverseJacobian:
+                  light_model: str = "surface", rank: int = 3, fit: str = "forward") -> InverseJacobian:
     """Fit ``method`` on a data set: feature states ``s`` (N, 4), their rates ``s_dot`` (N, 4),
     tip velocities ``v`` (N, 3) and tip positions ``tip_pos_m`` (N, 3, for the analytic DLT).
     ``fit``/``rank``: how the local models are fitted (:func:`~.base.local_lls`)."""

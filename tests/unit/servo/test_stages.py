@@ -127,25 +127,23 @@ def test_approach_needs_the_height_band(fd: Feeder) -> None:
     assert fd.stage == Stage.SCAN
 
 
-def test_scan_moves_the_target_and_finishes_with_retract_then_done(fd: Feeder) -> None:
+def test_scan_drives_the_tip_along_the_line_and_finishes_with_retract_then_done(fd: Feeder) -> None:
     fd.submit()
     fd.run(0.5)
     assert fd.stage == Stage.SCAN
     fd.vel = [0.005, 0.0, 0.0]  # robot reports the set speed
-    fd.run(0.5)
-    p1 = fd.ctl.progress()
-    assert 0 < p1 < 1
-    v = fd.cmds[-1]
-    assert v[0] > 0.003  # feed-forward along +u, which is +x for this camera
-    # the tip follows the target exactly
+    v = fd.step()
+    assert v[0] == pytest.approx(0.005, rel=0.05) and abs(v[1]) < 5e-4  # feed-forward along +u = +x here
+    # the tip moves along the line (2 px per frame); the image target rides with it
     for _ in range(600):
-        tgt = fd.ctl.line.point(fd.ctl._scan.sigma_px)
-        fd.s = [float(tgt[0]), float(tgt[1])] * 2
+        fd.s = [fd.s[0] + 2.0, fd.s[1]] * 2
         fd.step()
         if fd.stage != Stage.SCAN:
             break
+        assert fd.ctl.target_px()[0] == pytest.approx(fd.s[0])
+        assert 0 < fd.ctl.progress() < 1
     assert fd.stage == Stage.RETRACT and fd.ctl.reason == "scan complete"
-    assert fd.ctl.progress() == pytest.approx(1.0)
+    assert fd.s[0] >= END[0] - fd.ctl.cfg.stages.end_tol_px  # finished within the end tolerance
     assert fd.cmds[-1][2] > 0 and np.allclose(fd.cmds[-1][:2], 0)  # straight up
     for _ in range(200):
         fd.z += 0.01 / 30  # robot rises at the commanded 10 mm/s
@@ -166,19 +164,16 @@ def test_retract_ends_by_timeout_when_the_robot_cannot_rise(fd: Feeder) -> None:
     assert fd.stage == Stage.ABORTED and fd.ctl.reason == "test"
 
 
-def test_scan_speed_loop_raises_the_target_rate_when_the_tip_is_slow(fd: Feeder) -> None:
+def test_scan_speed_loop_raises_the_feed_forward_when_the_tip_is_slow(fd: Feeder) -> None:
+    fd.vel = [0.005, 0.0, 0.0]  # the robot moves at the set speed from the start
     fd.submit()
-    fd.run(0.5)
-    fd.vel = [0.005, 0.0, 0.0]
-    fd.run(0.1)
-    fd.run(0.3)
-    rate_ok = fd.ctl._scan.rate_px_s
-    fd.ctl._scan.sigma_px = 0.0  # (keep the lag small: the target did not run away)
-    fd.vel = [0.002, 0.0, 0.0]
-    fd.run(0.6)
-    fd.ctl._scan.sigma_px = 0.0
-    fd.step()
-    assert fd.ctl._scan.rate_px_s > 1.2 * rate_ok
+    fd.run(1.5)
+    assert fd.stage == Stage.SCAN
+    v_ok = float(np.linalg.norm(fd.cmds[-1][:2]))
+    assert fd.ctl._scan.scale == pytest.approx(1.0, abs=0.02)
+    fd.vel = [0.003, 0.0, 0.0]  # the tip is slower than commanded (say friction)
+    fd.run(1.0)
+    assert fd.ctl._scan.scale > 1.2 and np.linalg.norm(fd.cmds[-1][:2]) > 1.2 * v_ok
 
 
 def test_the_scan_commands_the_feed_forward_on_the_very_step_the_approach_ends(fd: Feeder) -> None:
@@ -226,27 +221,33 @@ def test_scan_speed_loop_measures_the_3d_speed() -> None:
         while f.stage == Stage.APPROACH:
             f.step()
         f.vel = [0.004, 0.0, 0.003]  # 5 mm/s along a slope: 4 mm/s horizontally
-        for _ in range(60):
-            tgt = f.ctl.line.point(f.ctl._scan.sigma_px)
-            f.s = [float(tgt[0]), float(tgt[1])] * 2
-            f.step()
-        rates[three_d] = f.ctl._scan.rate_px_s / f.ctl._scan.nominal_px_s
+        f.run(2.0)
+        rates[three_d] = f.ctl._scan.scale
     assert rates[True] == pytest.approx(1.0, abs=0.05)  # 3-D speed = set speed: no correction
-    assert rates[False] > 1.15  # horizontal only: the loop speeds the target up
+    assert rates[False] > 1.15  # horizontal only: the loop speeds the feed-forward up
 
 
-def test_target_waits_for_a_lagging_tip(fd: Feeder) -> None:
+def test_a_tip_that_stops_progressing_stalls_the_scan(fd: Feeder) -> None:
     fd.submit()
     fd.run(0.5)
     assert fd.stage == Stage.SCAN
     fd.vel = [0.005, 0.0, 0.0]
-    fd.run(3.0)  # the tip never moves: the target runs ahead by at most the lead limit
-    lag = fd.ctl._scan.sigma_px
-    assert lag <= fd.ctl.cfg.stages.scan_lead_max_px + 1.0
-    assert fd.ctl._scan.rate_px_s < 0.1 * fd.ctl._scan.nominal_px_s
+    fd.run(3.0)  # the tip never moves: the target stays with it, the feed-forward keeps pushing
+    assert fd.ctl.target_px()[0] == pytest.approx(START[0]) and fd.cmds[-1][0] > 0.003
     assert fd.stage == Stage.SCAN
-    fd.run(5.0)  # stalled too long
+    fd.run(2.5)  # no progress for 5 s
     assert fd.stage == Stage.RETRACT and "stalled" in fd.ctl.reason
+
+
+def test_the_target_never_moves_back_along_the_line(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.5)
+    fd.s = [START[0] + 10.0, START[1]] * 2
+    fd.step()
+    fd.s = [START[0] + 4.0, START[1] + 1.0] * 2  # the tip slides back a little
+    fd.step()
+    assert fd.ctl.target_px() == pytest.approx([START[0] + 10.0, START[1]])
+    assert fd.ctl._error[0] == pytest.approx(-6.0) and fd.ctl._error[1] == pytest.approx(1.0)
 
 
 def test_scan_tracking_error_aborts(fd: Feeder) -> None:

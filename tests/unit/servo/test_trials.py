@@ -102,7 +102,8 @@ class ScriptedSystem:
                 self.bus.publish(KEYS.features, Features(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
                                                          [0.0] * 4, [0.0] * 4, True, True))
                 self.bus.publish(KEYS.height, Height(self.t_ns, 0, h, 0.05, True))
-            if self.t_ns % (50 * MS) == 0 or self._advance():
+            changed = self._advance()
+            if changed or self.t_ns % (50 * MS) == 0:
                 self.bus.publish(KEYS.servo_status, ServoStatus(self.t_ns, 0, self.stage, self.line_id))
             time.sleep(self.wall_step_s)
 
@@ -112,7 +113,7 @@ class ScriptedSystem:
         while self.script and self.script[0][0] <= self.t_ns:
             _, stage, pos = self.script.pop(0)
             self.pos = pos
-            changed, self.stage = stage != self.stage, stage
+            changed, self.stage = changed or stage != self.stage, stage
         return changed
 
     def _serve(self) -> None:
