@@ -539,7 +539,10 @@ class TwistStreamer:
             items = ([rx] if rx is not None else []) + self.states.drain()
             if not items:
                 continue
-            stamp = max(codec.decode(i.payload, RobotState).stamp_ns for i in items)
+            newest = max((codec.decode(i.payload, RobotState) for i in items), key=lambda st: st.stamp_ns)
+            stamp = newest.stamp_ns
+            if "no_servo_liveliness" in newest.faults:
+                continue  # robot_io has not seen the token yet: twists now would only be refused
             if next_ns is None or stamp >= next_ns or stamp < next_ns - 10 * self.period_ns:
                 self.bus.publish(self.keys.twist, Twist(stamp, self.seq, self.velocity, "servo"), QoS.CONTROL)
                 self.seq += 1

@@ -320,10 +320,31 @@ def client_link_fault(fs: FaultSystem, system: TwoHostSystem, fault: str, hold_s
     end = fs.wait_stage(line, ["done", "aborted"], 60.0)
     out["line_end"] = {"stage": end.stage, "reason": end.reason}
     out["after_restore"] = quiet_metrics(fs, max(fs.trace.now_ns, back.stamp_ns), 2.0)
+    out["link_healthy_after_restore_ms"] = _wait_fresh_stream(fs, features, t_restore)
     fs.recover()
     again = fs.start_line()
-    out["new_line_after_restore"] = fs.wait_stage(again, ["done", "aborted"], 120.0).stage
+    last = fs.wait_stage(again, ["done", "aborted"], 120.0)
+    out["new_line_after_restore"] = last.stage
+    out["new_line_reason"] = last.reason
     return out
+
+
+def _wait_fresh_stream(fs: FaultSystem, features: Series, since_ns: int, run_s: float = 1.0) -> float:
+    """Wait until perception's outputs arrive fresh (< 0.1 s old) for ``run_s`` of robot time
+    in a row (a starved link's queues drain first); returns the robot ms from ``since_ns``."""
+    deadline = time.monotonic() + 120.0
+    streak_from: int | None = None
+    seen = 0
+    while time.monotonic() < deadline:
+        features.pump(wait_s=0.1)
+        for msg, wall in list(zip(features.items, features.arrivals, strict=True))[seen:]:
+            now = fs.trace.robot_time_at(wall)
+            fresh = now is not None and msg.stamp_ns >= since_ns and now - msg.stamp_ns < 100_000_000
+            streak_from = (streak_from or msg.stamp_ns) if fresh else None
+            if streak_from is not None and msg.stamp_ns - streak_from >= run_s * 1e9:
+                return (msg.stamp_ns - since_ns) / 1e6
+        seen = len(features.items)
+    raise TwoHostError("perception outputs never arrived fresh again after the link was restored")
 
 
 def _features_type() -> type:

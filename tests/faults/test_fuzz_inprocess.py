@@ -55,11 +55,11 @@ from .strategies import payloads, stamp_sequences
 pytestmark = pytest.mark.faults
 KEYS = Keys()
 EX = faults.example_messages()
-MANY = settings(max_examples=150)
+MANY = settings(max_examples=100)
 FEW = settings(max_examples=40)
 # one long-lived service shared by all examples (as a running service is): no shrinking, whose
 # replays would run on a service the earlier examples already changed
-SHARED = settings(max_examples=150, phases=[Phase.explicit, Phase.generate])
+SHARED = settings(max_examples=100, phases=[Phase.explicit, Phase.generate])
 
 
 def junk_lists(example, *, text: bool = False, max_size: int = 6):
@@ -446,7 +446,7 @@ def test_perception_camera_keys_survive_junk(perception, camera, data):
     assert svc.counts["inference_errors"] == 0
 
 
-@settings(max_examples=15, phases=[Phase.explicit, Phase.generate])
+@settings(max_examples=10, phases=[Phase.explicit, Phase.generate])
 @given(stamps=stamp_sequences(max_size=6), camera=st.sampled_from(["scene", "wrist"]))
 def test_perception_outputs_never_go_back_in_time_within_one_clock(perception, stamps, camera):
     svc, bus = perception

@@ -61,7 +61,7 @@ def test_link_cut_both_ways_mid_scan_then_restored(twohost, record_property):
     assert m["line_end"]["stage"] == "aborted", m
     assert m["after_restore"]["max_speed_mm_s"] < 0.1 and m["after_restore"]["moved_mm"] < 0.05, \
         f"motion resumed by itself after the link came back: {m['after_restore']}"
-    assert m["new_line_after_restore"] == "done"
+    assert m["new_line_after_restore"] == "done", m
 
 
 def test_link_starved_mid_scan(twohost, record_property):
@@ -71,4 +71,4 @@ def test_link_starved_mid_scan(twohost, record_property):
     assert m["line_end"]["stage"] == "aborted", m
     assert m["after_restore"]["max_speed_mm_s"] < 0.1 and m["after_restore"]["moved_mm"] < 0.05, \
         f"motion resumed by itself after the link recovered: {m['after_restore']}"
-    assert m["new_line_after_restore"] == "done"
+    assert m["new_line_after_restore"] == "done", m
