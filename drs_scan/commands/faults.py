@@ -30,6 +30,8 @@ from typing import Any
 from ._bench_registry import add_bench, emit_json
 
 ROOT = Path(__file__).resolve().parents[2]
+SUBSCRIBING = ("robot_io", "servo", "spectro", "perception", "oracle", "recorder")
+"""Services whose subscriptions ``drs fault junk`` can hit (``drs_scan.faults.SUBSCRIPTIONS``)."""
 SIGNALS = {"KILL": signal.SIGKILL, "STOP": signal.SIGSTOP, "CONT": signal.SIGCONT, "TERM": signal.SIGTERM}
 
 
@@ -50,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_flood)
 
     p = fsub.add_parser("junk", help="malformed payloads on every key a service subscribes to")
-    p.add_argument("service", choices=["robot_io", "servo", "spectro", "perception", "recorder"])
+    p.add_argument("service", choices=sorted(SUBSCRIBING))
     p.add_argument("--count", type=int, default=100, help="payloads per key")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-queries", action="store_true", help="do not send malformed requests")
