@@ -319,7 +319,11 @@ def client_link_fault(fs: FaultSystem, system: TwoHostSystem, fault: str, hold_s
         t_fault + 200_000_000 < s < t_restore for s in fresh_stamps(fs, features, t_fault))
     end = fs.wait_stage(line, ["done", "aborted"], 60.0)
     out["line_end"] = {"stage": end.stage, "reason": end.reason}
-    out["after_restore"] = quiet_metrics(fs, max(fs.trace.now_ns, back.stamp_ns), 2.0)
+    # servo ends its retract by falling silent: robot_io runs the last (upward) command until its
+    # 100 ms watchdog, so the quiet window starts once that is over
+    settled = max(end.stamp_ns + 300_000_000, back.stamp_ns)
+    fs.trace.wait_robot_time(settled, 60.0)
+    out["after_restore"] = quiet_metrics(fs, settled, 2.0)
     out["link_healthy_after_restore_ms"] = _wait_fresh_stream(fs, features, t_restore)
     fs.recover()
     again = fs.start_line()

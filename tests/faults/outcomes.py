@@ -39,8 +39,12 @@ def stop_latency_ms(trace: StateTrace, t_cmd_ns: int, until_ns: int | None = Non
     return (stopped - t_cmd_ns) / MS
 
 
+SETTLE_MS = 300.0  # servo ends a retract by falling silent: robot_io's watchdog (100 ms) ends the motion
+
+
 def assert_quiet(fs: FaultSystem, t0_ns: int, what: str, seconds: float = QUIET_S) -> None:
-    """No motion for ``seconds`` of robot time from ``t0_ns``: nothing resumed by itself."""
-    q = faults.quiet_metrics(fs, t0_ns, seconds)
+    """No motion for ``seconds`` of robot time from ``SETTLE_MS`` after ``t0_ns``: nothing
+    resumed by itself (the settle skips the tail of a retract that just ended)."""
+    q = faults.quiet_metrics(fs, t0_ns + int(SETTLE_MS * MS), seconds)
     assert q["max_speed_mm_s"] < 0.1 and q["moved_mm"] < 0.05, \
         f"motion resumed by itself after {what}: {q['max_speed_mm_s']:.2f} mm/s, moved {q['moved_mm']:.3f} mm"

@@ -53,27 +53,39 @@ def active(fs: FaultSystem, line: str, commanding_s: float = 0.5) -> faults.Stat
     return fs.trace.wait(lambda s: s.stamp_ns >= t0 and s.commanding, 120.0, f"servo commanding {line}")
 
 
-def _perception_loss(fs: FaultSystem, sig: int, pause_s: float) -> dict[str, float]:
-    """Kill or pause perception on an active line; measure hold, stop, abort and retract (robot time from
-    the last fresh perception output, :func:`drs_scan.faults.loss_metrics`)."""
-    features = faults.Series(fs.bus.subscribe(KEYS.features, capacity=10_000), Features)
-    line = fs.start_line()
-    mid = active(fs, line)
-    name = fs.perception
-    pid = fs.signal(name, sig)
-    try:
-        end = fs.wait_stage(line, ["aborted", "done"], 60.0)
-        if sig == signal.SIGSTOP:
-            fs.trace.wait_robot_time(mid.stamp_ns + int(pause_s * S), 60.0)
-    finally:
-        if sig == signal.SIGSTOP:
-            fs.signal(name, signal.SIGCONT)
-    features.pump()
-    assert end.stage == "aborted" and "lost" in end.reason, end
-    m = faults.loss_metrics(fs, line, features, mid.stamp_ns - S)
-    m.pop("t_lost_ns")
-    m["pid"] = pid
-    return m
+def _perception_loss(fs: FaultSystem, sig: int, pause_s: float, attempts: int = 3) -> dict[str, float]:
+    """Kill or pause perception on an active line; measure hold, stop, abort and retract (robot
+    time from the last fresh perception output, :func:`drs_scan.faults.loss_metrics`).
+
+    The trained networks are not perfect: servo may end a line for a reason of its own (e.g. a
+    bad height estimate, "pressed in ...") before the loss takes effect. Such an attempt measures
+    nothing about the fault and is repeated (``attempts`` in all; a SIGKILLed perception is
+    waited for first)."""
+    for attempt in range(attempts):
+        features = faults.Series(fs.bus.subscribe(KEYS.features, capacity=10_000), Features)
+        line = fs.start_line()
+        mid = active(fs, line)
+        name = fs.perception
+        pid = fs.signal(name, sig)
+        try:
+            end = fs.wait_stage(line, ["aborted", "done"], 60.0)
+            if sig == signal.SIGSTOP:
+                fs.trace.wait_robot_time(mid.stamp_ns + int(pause_s * S), 60.0)
+        finally:
+            if sig == signal.SIGSTOP:
+                fs.signal(name, signal.SIGCONT)
+        features.pump()
+        features.inbox.close()
+        if end.stage == "aborted" and "lost" in end.reason:
+            m = faults.loss_metrics(fs, line, features, mid.stamp_ns - S)
+            m.pop("t_lost_ns")
+            m["pid"] = pid
+            m["attempt"] = attempt + 1
+            return m
+        if sig == signal.SIGKILL:
+            fs.wait_restarted(name, pid)
+        make_ready(fs)
+    pytest.fail(f"servo ended every line for another reason before the loss took effect (last: {end.reason})")
 
 
 def test_sigkill_perception_mid_scan(ready, request, record_property):
