@@ -1009,12 +1009,22 @@ def fresh_stamps(fs: FaultSystem, outputs: Series, since_ns: int, fresh_ns: int 
     return out
 
 
+def hold_start_ns(trace: StateTrace, t0_ns: int, t1_ns: int | None) -> int | None:
+    """Start of servo's hold in [t0, t1): the first state after the last one in which robot_io
+    still executed a non-zero command (a watchdog blip before the hold, when a delayed twist
+    came back, does not count). None if robot_io never stopped commanding in the window."""
+    states = trace.between(t0_ns, None if t1_ns is None else t1_ns - 1)
+    last = max((i for i, s in enumerate(states) if s.commanding), default=-1)
+    return states[last + 1].stamp_ns if last + 1 < len(states) else None
+
+
 def loss_metrics(fs: FaultSystem, line_id: str, features: Series, since_ns: int) -> dict[str, Any]:
     """What happened after fresh perception outputs stopped reaching servo (robot time, ms):
 
     - ``t_lost_ns``: stamp of the last fresh feature before the first gap in fresh features
       (:func:`fresh_stamps`; a restarted or reconnected perception is fresh again later);
-    - ``hold_after_lost_ms``: until robot_io first executes a zero command (servo's hold);
+    - ``hold_after_lost_ms``: until robot_io stops executing non-zero commands for good before the
+      retract (servo's hold, :func:`hold_start_ns`);
     - ``stop_after_hold_ms``: from that hold until the tip stays below 0.1 mm/s (up to the retract);
     - ``abort_retract_after_lost_ms``: until servo reports ``retract`` for the line (None if never);
     - ``retract_mm``: how far the tip rose during the retract.
@@ -1027,7 +1037,7 @@ def loss_metrics(fs: FaultSystem, line_id: str, features: Series, since_ns: int)
     fs.status.pump()
     retract = next((s for s in fs.status.items if s.line_id == line_id and s.stage == "retract"
                     and s.stamp_ns >= t_lost), None)
-    t_hold = next((s.stamp_ns for s in fs.trace.between(t_lost) if not s.commanding), None)
+    t_hold = hold_start_ns(fs.trace, t_lost, retract.stamp_ns if retract else None)
     out: dict[str, Any] = {"t_lost_ns": t_lost, "hold_after_lost_ms": ms(None if t_hold is None else t_hold - t_lost)}
     if t_hold is not None:
         stopped = fs.trace.stopped_at_ns(t_hold, retract.stamp_ns if retract else None)

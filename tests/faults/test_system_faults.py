@@ -183,7 +183,8 @@ def test_stale_perception_stream_holds(ready, request, record_property):
         fs.sup.ctl("start", name)
         fs.wait_token(name, True)
     until = gave_up.stamp_ns if gave_up is not None else None
-    t_hold = next(s.stamp_ns for s in fs.trace.between(t_stale) if not s.commanding)
+    t_hold = faults.hold_start_ns(fs.trace, t_stale, until or t_stale + 3 * S)
+    assert t_hold is not None, "servo kept commanding on stale features"
     stop_ms = stop_latency_ms(fs.trace, t_hold, until or t_stale + 3 * S)
     held_still = fs.trace.max_speed(t_hold + int(stop_ms * MS), until or t_stale + 3 * S)
     record(request, record_property, hold_after_stale_ms=(t_hold - t_stale) / MS, stop_after_hold_ms=stop_ms,
