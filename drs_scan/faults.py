@@ -998,15 +998,25 @@ def last_before_gap(stamps: Sequence[int], gap_ns: int = 100 * NS_PER_MS) -> int
 
 
 def fresh_stamps(fs: FaultSystem, outputs: Series, since_ns: int, fresh_ns: int = 200 * NS_PER_MS) -> list[int]:
-    """Stamps of the perception outputs that were *fresh* when they arrived (younger than
-    ``fresh_ns`` against the robot time known then: servo's hold bound), in arrival order.
+    """Stamps of the usable perception outputs (:func:`usable`) that were *fresh* when they
+    arrived (younger than ``fresh_ns`` against the robot time known then: servo's hold bound), in
+    arrival order.
     Outputs held back by a cut or starved link arrive late and stale: they are left out."""
     out = []
     for msg, wall in zip(outputs.items, outputs.arrivals, strict=True):
+        if not usable(msg):
+            continue
         now = fs.trace.robot_time_at(wall)
         if msg.stamp_ns >= since_ns and now is not None and now - msg.stamp_ns <= fresh_ns:
             out.append(msg.stamp_ns)
     return out
+
+
+def usable(msg: Any) -> bool:
+    """Whether servo would use this perception output (features: tip and light valid)."""
+    if isinstance(msg, Features):
+        return bool(msg.tip_valid and msg.light_valid)
+    return bool(getattr(msg, "valid", True))
 
 
 def hold_start_ns(trace: StateTrace, t0_ns: int, t1_ns: int | None) -> int | None:
@@ -1039,6 +1049,8 @@ def loss_metrics(fs: FaultSystem, line_id: str, features: Series, since_ns: int)
                     and s.stamp_ns >= t_lost), None)
     t_hold = hold_start_ns(fs.trace, t_lost, retract.stamp_ns if retract else None)
     out: dict[str, Any] = {"t_lost_ns": t_lost, "hold_after_lost_ms": ms(None if t_hold is None else t_hold - t_lost)}
+    window = fs.trace.between(t_lost, retract.stamp_ns if retract else t_lost + 3 * NS_PER_S)
+    out["commanding_runs_ms"] = _runs([(s.stamp_ns - t_lost) / NS_PER_MS for s in window if s.commanding])
     if t_hold is not None:
         stopped = fs.trace.stopped_at_ns(t_hold, retract.stamp_ns if retract else None)
         out["stop_after_hold_ms"] = ms(None if stopped is None else stopped - t_hold)
@@ -1047,6 +1059,18 @@ def loss_metrics(fs: FaultSystem, line_id: str, features: Series, since_ns: int)
         during = fs.trace.between(retract.stamp_ns, retract.stamp_ns + 6 * NS_PER_S)
         out["retract_mm"] = (max(s.tip_pos_m[2] for s in during) - during[0].tip_pos_m[2]) * 1e3 if during else None
     return out
+
+
+def _runs(times_ms: list[float], gap_ms: float = 10.0) -> list[list[float]]:
+    """Consecutive sample times grouped into [start, end] runs (a diagnosis of when robot_io
+    still executed commands after perception was lost)."""
+    runs: list[list[float]] = []
+    for t in times_ms:
+        if runs and t - runs[-1][1] <= gap_ms:
+            runs[-1][1] = t
+        else:
+            runs.append([t, t])
+    return runs[:10]
 
 
 def quiet_metrics(fs: FaultSystem, t0_ns: int, seconds: float, timeout_s: float = 60.0) -> dict[str, float]:

@@ -79,6 +79,7 @@ def _perception_loss(fs: FaultSystem, sig: int, pause_s: float, attempts: int = 
         if end.stage == "aborted" and "lost" in end.reason:
             m = faults.loss_metrics(fs, line, features, mid.stamp_ns - S)
             m.pop("t_lost_ns")
+            m["commanding_runs_ms"] = str(m["commanding_runs_ms"])
             m["pid"] = pid
             m["attempt"] = attempt + 1
             return m
