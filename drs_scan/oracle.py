@@ -205,8 +205,6 @@ class Oracle:
 
     def run(self, stop: threading.Event) -> None:
         """Serve until ``stop`` is set."""
-        log.info("oracle perception running: %.1f Hz, latency %.0f ms, noise %.2f px / %.3f mm",
-                 self.cfg.rate_hz, self.cfg.latency_s * 1e3, self.cfg.pixel_noise_px, self.cfg.height_noise_mm)
         while not stop.is_set():
             self.spin_once(self.cfg.poll_s)
 
@@ -230,6 +228,8 @@ def run(cfg: OracleConfig, bus_cfg: BusConfig) -> int:
     stop = stop_event_on_signals()
     with open_bus(bus_cfg) as bus:
         oracle = bootstrap(cfg, bus=bus, keys=Keys(bus_cfg.key_prefix))
+        log.info("oracle perception running: %.1f Hz, latency %.0f ms, noise %.2f px / %.3f mm",
+                 cfg.rate_hz, cfg.latency_s * 1e3, cfg.pixel_noise_px, cfg.height_noise_mm)
         try:
             oracle.run(stop)
         finally:

@@ -298,6 +298,19 @@ def kmeans_switches(series_npz: str | Path, model: str | Path) -> dict[str, Any]
     return out
 
 
+def approach_end_height(series_npz: Path, line_id: str) -> tuple[float, float]:
+    """Median and minimum true contact height (mm) over the last second of a trial's approach."""
+    import numpy as np
+
+    z = np.load(series_npz)
+    t, stage, h = z[f"{line_id}/t_s"], z[f"{line_id}/stage"], z[f"{line_id}/contact_height_mm"]
+    app = stage == "approach"
+    if not app.any():
+        return float("nan"), float("nan")
+    last = app & (t >= t[app].max() - 1.0)
+    return float(np.median(h[last])), float(np.min(h[last]))
+
+
 def _run_name(summary_path: str) -> str:
     d = Path(summary_path).parent
     return d.parent.name if d.name == "out" else d.name
@@ -316,11 +329,13 @@ def cmd_twin_report(args: argparse.Namespace) -> int:
                 print(report_row(f"{name}: {sample}", a, clean_speed(series, a["rows"])))
     for path in args.summaries:
         res = json.loads(Path(path).read_text())
+        series = Path(path).parent / "series.npz"
         for r in res["all"]["rows"]:
             if not r["success"]:
+                h = approach_end_height(series, r["line_id"])
                 print(f"- {_run_name(path)} {r['line_id']}: {r['reason']} (servo: {r['servo_reason']}; "
-                      f"final height {r['final_height_mm']} mm, min {r['min_height_mm']} mm, "
-                      f"max force {r['max_force_n']} N)")
+                      f"height over the approach's last second {_fmt(h[0])} mm (min {_fmt(h[1])}), "
+                      f"min {r['min_height_mm']} mm, max force {r['max_force_n']} N)")
     if args.kmeans_model:
         for path in args.summaries:
             sw = kmeans_switches(Path(path).parent / "series.npz", args.kmeans_model)
