@@ -355,13 +355,19 @@ class ServoController:
         if self.stage != Stage.SCAN or self.line is None:
             return a_vs
         out = np.array(a_vs, float) * c.scan_gain_scale
+        u = self._tissue_direction(j_inv)
+        return out - (1.0 - c.scan_along_gain) * float(out @ u) * u
+
+    def _tissue_direction(self, j_inv: np.ndarray) -> np.ndarray:
+        """Unit horizontal direction (world) in which the tip must move for its image to move
+        along the line: ``J⁺ [d; d]`` without its vertical part, normalised."""
+        assert self.line is not None
         u = feedforward(j_inv, self.line.direction)
         u[2] = 0.0
-        n = float(np.linalg.norm(u))
-        if n > 0 and c.scan_along_gain != 1.0:
-            u /= n
-            out -= (1.0 - c.scan_along_gain) * float(out @ u) * u
-        return out
+        norm = float(np.linalg.norm(u))
+        if norm <= 1e-9:
+            raise DrsError("inverse Jacobian gives no motion along the line")
+        return u / norm
 
     def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The scan's image target and feed-forward velocity (m/s, world).
@@ -379,11 +385,7 @@ class ServoController:
         sc = self._scan
         line = self.line
         v_set = line.speed_mm_s / 1000.0
-        u = feedforward(j_inv, line.direction)
-        u[2] = 0.0
-        norm = float(np.linalg.norm(u))
-        if norm <= 1e-9:
-            raise DrsError("inverse Jacobian gives no motion along the line")
+        u = self._tissue_direction(j_inv)
         vel = np.asarray(self.robot.tip_vel_m_s, float)
         meas = float(np.linalg.norm(vel[:3] if c.scan_speed_3d else vel[:2])) if vel.size >= 3 else 0.0
         if sc.speed_m_s is None:
@@ -399,7 +401,7 @@ class ServoController:
         proj = float(((s[:2] + s[2:]) / 2 - line.start) @ line.direction)
         sc.sigma_px = float(np.clip(max(sc.sigma_px, proj), 0.0, line.length_px))
         moving = sc.sigma_px < line.length_px
-        ff = u / norm * (v_set * sc.scale) if moving else np.zeros(3)
+        ff = u * (v_set * sc.scale) if moving else np.zeros(3)
         return line.point(min(line.length_px, sc.sigma_px + c.scan_lead_px)), ff
 
     def _check_progress(self, e: np.ndarray, d_mm: float, tune: SampleTuning) -> None:
