@@ -139,3 +139,16 @@ def test_malformed_truth_is_counted_and_ignored() -> None:
 def test_declares_its_liveliness_token() -> None:
     rig = Rig()
     assert rig.servo.watch_liveliness(KEYS.alive("oracle")).alive()
+
+
+def test_the_twin_launch_turns_the_cameras_off_and_frees_robot_io_only_without_servo() -> None:
+    from drs_scan.commands.oracle import TwinSystem
+
+    with_servo = TwinSystem(run_dir="x", real_time_factor=0.5, robot_set=["seed=3"]).robot_args()
+    sets = with_servo[1::2]
+    assert with_servo[::2] == ["--set"] * len(sets)
+    assert {"backend=sim", "scene.enabled=false", "wrist.enabled=false", "real_time_factor=0.5",
+            "truth_hz=100.0", "seed=3"} == set(sets)
+    assert sets[-1] == "seed=3"  # user overrides come last and win
+    without = TwinSystem(run_dir="x", servo=False).robot_args()
+    assert "safety.require_servo_liveliness=false" in without
