@@ -91,7 +91,7 @@ stages:
   retract_timeout_s: 5.0
 safety:
   hold_after_s: 0.2
-  abort_after_s: 1.0
+  abort_after_s: 0.45
   robot_lost_s: 0.3
   robot_lost_wall_s: 1.0
   require_robot_liveliness: true

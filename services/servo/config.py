@@ -170,16 +170,19 @@ class StageConfig:
 class SafetyConfig:
     """Input freshness (robot time) and robot_io presence.
 
-    Features/height older than ``hold_after_s`` → hold (zero twist); older than
-    ``abort_after_s`` → abort and retract. No RobotState for ``robot_lost_s`` of robot time (or
-    ``robot_lost_wall_s`` of wall time: the robot clock itself stopped), or robot_io's
-    liveliness token gone → stop commanding and abort (no retract possible). A RobotState
-    stamped ``clock_jump_s`` behind the previous one is a robot clock restart (reset); perception
-    stamps that far ahead of the robot state are ignored.
+    Features/height older than ``hold_after_s`` → hold (zero twist); no fresh (younger than
+    ``hold_after_s``) features and height for ``abort_after_s`` → abort and retract (a stream
+    that keeps arriving late is as lost as one that stopped). No RobotState for ``robot_lost_s``
+    of robot time (or ``robot_lost_wall_s`` of wall time: the robot clock itself stopped), two
+    RobotStates servo processes more than ``robot_lost_s`` apart (servo itself stalled: what it
+    would command is based on a world it did not watch), or robot_io's liveliness token gone →
+    stop commanding and abort (no retract possible). A RobotState stamped ``clock_jump_s`` behind
+    the previous one is a robot clock restart (reset); perception stamps that far ahead of the
+    robot state are ignored.
     """
 
     hold_after_s: float = 0.2
-    abort_after_s: float = 1.0
+    abort_after_s: float = 0.45
     robot_lost_s: float = 0.3
     robot_lost_wall_s: float = 1.0
     require_robot_liveliness: bool = True

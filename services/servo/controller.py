@@ -111,6 +111,7 @@ class ServoController:
         self._last_cmd: np.ndarray | None = None
         self._error = np.zeros(4)
         self._settle_err: np.ndarray | None = None  # low-passed feature error (settle check)
+        self._fresh_ns = 0  # stamp of the newest view of the world that arrived fresh (< hold_after_s old)
         self._d_mm = 0.0
         self._beta = 1.0
 
@@ -127,6 +128,12 @@ class ServoController:
             self.clock.reset()
             self.features = self.height = None
             self.abort("robot clock restarted (robot_io reset)", retract=False)
+        gap = s_to_ns(self.cfg.safety.robot_lost_s)
+        if self.robot is not None and self.stage in ACTIVE and rs.stamp_ns > self.robot.stamp_ns + gap:
+            # servo did not watch the robot for that long (its own process stalled, or the link
+            # dropped robot states): never carry on with a command based on an unwatched world
+            self.abort(f"robot state gap of {ns_to_s(rs.stamp_ns - self.robot.stamp_ns):.2f} s "
+                       f"(servo or its link stalled)", retract=False)
         self.clock.observe(rs.stamp_ns)
         self.robot = rs
         self.robot_wall_s = self.wall_clock()
@@ -208,6 +215,7 @@ class ServoController:
         self.stage = stage
         self.reason = reason
         self._stage_since_ns = self.now_ns()
+        self._fresh_ns = self._stage_since_ns
         self._settled_since_ns = None
         self._settle_err = None
         self._last_cmd = None
@@ -284,11 +292,17 @@ class ServoController:
             return None, False
         if self.stage == Stage.RETRACT:
             return self._retract(), True
+        safety = self.cfg.safety
         age, what = self._input_age_s()
-        if age > self.cfg.safety.abort_after_s:
-            self.abort(f"{what} lost for {age:.2f} s")
+        fresh = age <= safety.hold_after_s and self.features is not None and self.height is not None
+        if fresh:  # the stamp of the older input: robot time the last fresh view of the world is from
+            self._fresh_ns = max(self._fresh_ns, self.now_ns() - s_to_ns(age))
+        unfresh_s = age_s(self.now_ns(), self._fresh_ns)
+        if unfresh_s > safety.abort_after_s:
+            why = f"lost for {age:.2f} s" if age >= unfresh_s - 1e-3 else f"stale for {unfresh_s:.2f} s"
+            self.abort(f"{what} {why}")
             return self._retract(), True
-        if age > self.cfg.safety.hold_after_s or self.features is None or self.height is None:
+        if not fresh:
             self._last_cmd = np.zeros(3)
             self._prev_feat_ns = None  # no integration across a hold
             return self._last_cmd, new

@@ -83,7 +83,7 @@ class ServoService:
         self.decoder = DecodeCounter(log)
         self.features = bus.subscribe(keys.features, capacity=16)
         self.height = bus.subscribe(keys.height, capacity=16)
-        self.robot_state = bus.subscribe(keys.robot_state, capacity=64)
+        self.robot_state = bus.subscribe(keys.robot_state, capacity=8)  # 40 ms at 200 Hz: a stall shows as a gap
         self.targets = bus.subscribe(keys.target, capacity=16)
         self.estops = bus.subscribe(keys.estop, capacity=16)
         self.status_queries = bus.queryable(keys.servo_cmd("status"))
@@ -97,6 +97,7 @@ class ServoService:
         self._last_status_wall = -1e18
         self.last_status: ServoStatus | None = None
         self._auto_ids = 0
+        self._rejected_in_pass = False
 
     # ------------------------------------------------------------------ loop
 
@@ -164,10 +165,7 @@ class ServoService:
         ctl.rejected += 1
         ctl.notice = f"target {line_id!r} rejected: {why}"
         self.decoder.reject(key, why)
-        status = ctl.status(self._next_status_seq())
-        status.reason = ctl.notice
-        self._last_status = (ctl.stage, ctl.reason, ctl.rejected)
-        self._send_status(status)
+        self._rejected_in_pass = True  # one status per pass says so (a flood must not stall control)
 
     def _publish_twist(self, v: np.ndarray | None, fresh: bool) -> None:
         if v is None:
@@ -191,6 +189,13 @@ class ServoService:
         ctl = self.controller
         now, wall = ctl.now_ns(), self.wall_clock()
         key = (ctl.stage, ctl.reason, ctl.rejected)
+        if self._rejected_in_pass:
+            self._rejected_in_pass = False
+            status = ctl.status(self._next_status_seq())
+            status.reason = ctl.notice
+            self._last_status = key
+            self._send_status(status)
+            return
         due = (key != self._last_status or now - self._last_status_ns >= NS_PER_S / self.cfg.status_hz
                or now < self._last_status_ns or wall - self._last_status_wall >= 1.0 / self.cfg.status_hz)
         if due:

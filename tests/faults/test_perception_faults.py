@@ -102,11 +102,6 @@ def test_sigkill_perception_mid_scan(ready, request, record_property):
     record(request, record_property, **m, new_pid=new_pid)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "servo aborts only after safety.abort_after_s = 1.0 s of stale features (it holds from 0.2 s) and does "
-    "not watch perception's liveliness token, so losing perception aborts and retracts ~1.0 s later, not "
-    "within 0.5 s. Fix in servo: abort_after_s <= 0.5 s, or abort when drs/alive/perception disappears "
-    "(the oracle's token is alive/oracle)."))
 def test_perception_loss_aborts_and_retracts_within_half_a_second():
     measured = MEASURED.get("test_sigkill_perception_mid_scan")
     if not measured:

@@ -76,13 +76,6 @@ def test_servo_commands_during_an_approach_before_the_stall():
     assert twists and np.linalg.norm(twists[-1].linear_m_s) > 1e-3
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "servo does not notice a stall of its own: after 1 s without processing anything it drains the fresh "
-    "robot state and features that queued up, finds nothing stale and commands the active line again "
-    "(seen on the system too: tests/faults/test_system_faults.py::test_sigstop_servo_mid_scan_then_sigcont, "
-    "12 mm/s and 5.4 mm of motion after SIGCONT in one run). robot_io takes it as a new command sequence "
-    "(servo was silent > watchdog_ms). Fix in servo: a gap of more than safety.robot_lost_s between two "
-    "robot states it processes (or between two passes of its loop) must abort the line without retract."))
 def test_servo_does_not_command_after_a_stall_of_its_own():
     c = Clocked()
     c.run(0.1)

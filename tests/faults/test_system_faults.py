@@ -196,16 +196,11 @@ def test_stale_perception_stream_holds(ready, request, record_property):
     assert end.stage in ("done", "aborted")
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "servo's staleness check looks at the age of the newest feature only: a stream that keeps arriving "
-    "0.5 s late is always 'stale' (> hold_after_s 0.2 s) and never 'lost' (> abort_after_s 1.0 s), so servo "
-    "holds in contact for ever instead of aborting and retracting. Fix in servo: abort when no fresh "
-    "(< hold_after_s) feature has been seen for abort_after_s, i.e. time the hold itself."))
 def test_stale_perception_stream_aborts_and_retracts():
     measured = MEASURED.get("test_stale_perception_stream_holds")
     if not measured:
         pytest.skip("needs test_stale_perception_stream_holds's measurement")
-    assert measured["gave_up"] and measured["gave_up_after_stale_ms"] <= 1000.0 + 250.0
+    assert measured["gave_up"] and measured["gave_up_after_stale_ms"] <= 500.0 + 250.0
 
 
 # ============================================================================ spectro

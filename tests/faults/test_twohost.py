@@ -22,7 +22,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.faults, pytest.mark.netns,
               pytest.mark.skipif(bool(REASON), reason=REASON or "network namespaces available")]
 STOP_BOUND_MS = 150.0
 HOLD_BOUND_MS = 300.0
-ABORT_BOUND_MS = 1000.0 + 100.0  # servo's abort_after_s (the 0.5 s requirement: test_system_faults' xfail)
+ABORT_BOUND_MS = 500.0  # servo aborts within 0.5 s of losing perception (issue #7)
 
 
 @pytest.fixture(scope="module")

@@ -299,17 +299,54 @@ def test_stale_inputs_hold_then_abort_and_retract(fd: Feeder, what: str, expect_
     fd.run(0.3)  # past hold_after_s = 0.2
     assert fd.stage == Stage.APPROACH
     assert np.array_equal(fd.cmds[-1], np.zeros(3))  # hold
-    fd.run(0.8)  # past abort_after_s = 1.0
+    fd.run(0.3)  # past abort_after_s = 0.45
     assert fd.stage == Stage.RETRACT and f"{what} lost" in fd.ctl.reason
     assert fd.cmds[-1][2] > 0
+
+
+def test_a_stream_that_stays_late_aborts_like_a_lost_one(fd: Feeder) -> None:
+    """Features keep arriving, each 0.3 s old (older than hold_after_s, younger than
+    abort_after_s): servo holds, then aborts and retracts abort_after_s after the last fresh one."""
+    fd.s = [330.0, 230.0, 330.0, 250.0]
+    fd.h = 10.0
+    fd.submit()
+    fd.run(0.5)
+    fd.features_on = False
+    late_s = 0.3
+    held, t_late = [], fd.t_ns
+    for _ in range(30):
+        fd.ctl.observe_features(Features(fd.t_ns - s_to_ns(late_s), 0, fd.s[:2], fd.s[2:], [0.0] * 4,
+                                         [0.0] * 4, True, True))
+        fd.step()
+        if fd.stage != Stage.APPROACH:
+            break
+        held.append(fd.cmds[-1])
+    assert fd.stage == Stage.RETRACT and "features stale" in fd.ctl.reason
+    gave_up_s = (fd.t_ns - t_late) / 1e9
+    assert gave_up_s <= fd.ctl.cfg.safety.abort_after_s + 0.05
+    assert all(np.array_equal(c, np.zeros(3)) for c in held[-5:])  # held still before giving up
+
+
+def test_a_gap_in_the_robot_states_servo_processes_aborts_without_retract(fd: Feeder) -> None:
+    """servo's own process stalled (no robot state processed for longer than robot_lost_s): it
+    must not carry on commanding the line with what queued up meanwhile."""
+    fd.s = [330.0, 230.0, 330.0, 250.0]
+    fd.h = 10.0
+    fd.submit()
+    fd.run(0.5)
+    assert fd.stage == Stage.APPROACH
+    fd.t_ns += s_to_ns(fd.ctl.cfg.safety.robot_lost_s + 0.1)
+    fd.step()
+    assert fd.stage == Stage.ABORTED and "robot state gap" in fd.ctl.reason
+    assert fd.cmds[-1] is None
 
 
 def test_invalid_light_counts_as_missing(fd: Feeder) -> None:
     fd.submit()
     fd.light_valid = False
-    fd.run(0.5)
+    fd.run(0.3)  # hold (past hold_after_s, before abort_after_s)
     assert np.array_equal(fd.cmds[-1], np.zeros(3))
-    fd.run(1.0)
+    fd.run(0.3)
     assert "features lost" in fd.ctl.reason
 
 
