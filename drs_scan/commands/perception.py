@@ -112,6 +112,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument(
             "--init", default="", metavar="CHECKPOINT", help="go on training from this checkpoint (its spec is kept)"
         )
+        p.add_argument("--aug", type=float, default=None, help="appearance augmentation strength (1 = default)")
         p.add_argument("--jitter-px", type=float, default=None, help="crop jitter of tip_fine / light training (px)")
         p.add_argument(
             "--spec",
@@ -150,7 +151,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     "tip": {"epochs": 60, "batch_size": 32, "lr": 2e-3, "max_minutes": 12.0},
     "tip_fine": {"epochs": 60, "batch_size": 64, "lr": 2e-3, "max_minutes": 8.0},
-    "light": {"epochs": 40, "batch_size": 32, "lr": 2e-3, "max_minutes": 10.0},
+    "light": {"epochs": 40, "batch_size": 32, "lr": 2e-3, "max_minutes": 10.0, "photometric": 2.0},
     "height": {"epochs": 60, "batch_size": 64, "lr": 2e-3, "max_minutes": 12.0},
     "spectral": {"epochs": 60, "batch_size": 64, "lr": 2e-3, "max_minutes": 4.0},
 }
@@ -190,6 +191,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides=overrides,
             init_from=args.init,
         )
+        cfg.photometric = args.aug if args.aug is not None else d.get("photometric", 1.0)
         if args.jitter_px is not None:
             cfg.tip_jitter_px = cfg.light_jitter_px = args.jitter_px
         report = train(task, cfg)

@@ -69,6 +69,8 @@ class TrainConfig:
     command: str = ""
     overrides: dict[str, Any] = field(default_factory=dict)
     init_from: str = ""
+    photometric: float = 1.0
+    """Strength of the appearance augmentation of scene crops (see :func:`photometric`)."""
     """Start from this checkpoint's weights (and spec) instead of a fresh network."""
 
 
@@ -155,14 +157,22 @@ def _model(task: str, spec: Any, cfg: TrainConfig) -> nn.Module:
 
 
 def photometric(x: torch.Tensor, rng: np.random.Generator, strength: float = 1.0) -> torch.Tensor:
-    """Random gain, per-channel balance, offset and noise on a float batch (N, C, H, W) in [0, 1]."""
+    """Random appearance changes on a float batch (N, C, H, W) in [0, 1], scaled by ``strength``
+    (1: gain ±20 %, channel balance ±8 %, gamma ±10 %, offset ±0.04, noise σ ≤ 0.02; 2 covers a
+    sample twice as dark as any seen in training)."""
     n, c = x.shape[:2]
-    gain = torch.from_numpy(rng.uniform(1 - 0.2 * strength, 1 + 0.2 * strength, (n, 1, 1, 1))).float()
-    bal = torch.from_numpy(rng.uniform(1 - 0.08 * strength, 1 + 0.08 * strength, (n, c, 1, 1))).float()
-    off = torch.from_numpy(rng.uniform(-0.04 * strength, 0.04 * strength, (n, 1, 1, 1))).float()
-    sigma = torch.from_numpy(rng.uniform(0, 0.02 * strength, (n, 1, 1, 1))).float()
-    noise = torch.from_numpy(rng.standard_normal(x.shape).astype(np.float32))
-    return (x * gain.to(x) * bal.to(x) + off.to(x) + sigma.to(x) * noise.to(x)).clamp_(0.0, 1.0)
+
+    def u(lo: float, hi: float, shape: tuple[int, ...]) -> torch.Tensor:
+        return torch.from_numpy(rng.uniform(lo, hi, shape).astype(np.float32)).to(x)
+
+    gain = u(max(0.2, 1 - 0.2 * strength), 1 + 0.2 * strength, (n, 1, 1, 1))
+    bal = u(1 - 0.08 * strength, 1 + 0.08 * strength, (n, c, 1, 1))
+    gamma = u(1 - 0.1 * strength, 1 + 0.1 * strength, (n, 1, 1, 1))
+    off = u(-0.04 * strength, 0.04 * strength, (n, 1, 1, 1))
+    sigma = u(0, 0.02 * strength, (n, 1, 1, 1))
+    noise = torch.from_numpy(rng.standard_normal(x.shape).astype(np.float32)).to(x)
+    y = x.clamp(1e-6, 1.0) ** gamma
+    return (y * gain * bal + off + sigma * noise).clamp_(0.0, 1.0)
 
 
 def to_batch(imgs: np.ndarray, device: str) -> torch.Tensor:
@@ -331,7 +341,7 @@ def train_tip(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any
                     boxes[k] = (w - boxes[k, 2], boxes[k, 1], w - boxes[k, 0], boxes[k, 3])
             present = ((pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)).astype(np.float32)
             yield (
-                photometric(to_batch(imgs, cfg.device), rng),
+                photometric(to_batch(imgs, cfg.device), rng, cfg.photometric),
                 torch.from_numpy(pts),
                 torch.from_numpy(boxes),
                 torch.from_numpy(present),
@@ -381,7 +391,7 @@ def train_tip_fine(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str
             boxes = np.clip(boxes, 0, size)
             present = np.ones(len(sel), np.float32)
             yield (
-                photometric(to_batch(imgs, cfg.device), rng),
+                photometric(to_batch(imgs, cfg.device), rng, cfg.photometric),
                 torch.from_numpy(pts),
                 torch.from_numpy(boxes),
                 torch.from_numpy(present),
@@ -458,7 +468,10 @@ def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str,
     def batches(rng: np.random.Generator) -> Iterator[tuple]:
         for sel in _epoch_index(rng, len(tr.images), cfg.batch_size, steps):
             imgs, masks, _, _ = sub_crops(tr, sel, (h, w), centres(tr, sel, rng), rng.random(len(sel)) < 0.5)
-            yield photometric(to_batch(imgs, cfg.device), rng), torch.from_numpy(masks.astype(np.float32))
+            yield (
+                photometric(to_batch(imgs, cfg.device), rng, cfg.photometric),
+                torch.from_numpy(masks.astype(np.float32)),
+            )
 
     def loss_fn(m: nn.Module, b: tuple) -> torch.Tensor:
         return F.binary_cross_entropy_with_logits(m(b[0])[:, 0], b[1].to(cfg.device))
