@@ -65,6 +65,7 @@ mixer:
   descent_min_m_s: 0.002
   descent_gain_per_s: 1.5
   height_compensation: true
+  surface_xy: true
 stages:
   approach_tol_px: 1.0
   height_band_mm: 0.5

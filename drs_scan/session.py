@@ -42,8 +42,28 @@ def load_session(path: str | Path, keys: Keys | None = None) -> Session:
             if m.topic == keys.camera_scene and s.first_scene_jpeg is None:
                 s.first_scene_jpeg = base64.b64decode(m.json()["data"])
             continue
-        s.by_topic[m.topic].append(m.json())
+        body = m.json()
+        body[LOG_NS] = m.log_time_ns
+        s.by_topic[m.topic].append(body)
     return s
+
+
+LOG_NS = "_log_time_ns"
+"""Key added to every loaded body: the recorder's log time (wall clock, ns)."""
+
+
+def epoch_start_log_ns(session: Session, keys: Keys, before_log_ns: int) -> int:
+    """Log time of the robot clock's last restart (a twin reset: a RobotState stamped before its
+    predecessor) before ``before_log_ns``; 0 if none. Stamps of different epochs overlap, so a
+    line's messages are taken from its own epoch only."""
+    start, prev = 0, None
+    for rs in session.topic(keys.robot_state):
+        if rs[LOG_NS] > before_log_ns:
+            break
+        if prev is not None and rs["stamp_ns"] < prev:
+            start = rs[LOG_NS]
+        prev = rs["stamp_ns"]
+    return start
 
 
 def decode_jpeg_rgb(data: bytes) -> np.ndarray:
@@ -90,8 +110,13 @@ def lines_of(session: Session, keys: Keys | None = None) -> list[LineRecord]:
         stages = [st["stage"] for st in sts]
         t0, t1 = t_status[0], t_status[-1]
         tgt = targets.get(line_id, {})
-        truth = _truth_series(session.topic(keys.sim_truth), t0, t1, t_status, stages)
-        feats = [f for f in session.topic(keys.features) if t0 <= f["stamp_ns"] / 1e9 <= t1]
+        since = epoch_start_log_ns(session, keys, sts[0].get(LOG_NS, 0))
+
+        def of_epoch(key: str, since: int = since) -> list[dict[str, Any]]:
+            return [m for m in session.topic(key) if m.get(LOG_NS, 0) >= since]
+
+        truth = _truth_series(of_epoch(keys.sim_truth), t0, t1, t_status, stages)
+        feats = [f for f in of_epoch(keys.features) if t0 <= f["stamp_ns"] / 1e9 <= t1]
         spectra = [sp for sp in session.topic(keys.spectrum) if sp.get("line_id") == line_id]
         out.append(LineRecord(
             line_id=line_id,

@@ -121,7 +121,11 @@ class MixerConfig:
     keeping the alpha floor); a number clamps to ``[beta_min, 1]`` instead.
     ``descent_*`` limit the downward speed near contact: ``|v_z down| <= descent_min_m_s +
     descent_gain_per_s * max(d, 0)``. ``height_compensation: false`` switches height
-    compensation off (``beta = 1``: visual servo alone; the seed's ablation)."""
+    compensation off (``beta = 1``: visual servo alone; the seed's ablation).
+    ``surface_xy``: with height compensation on, the visual servo's horizontal command comes
+    more and more (weight ``(1 - beta) / (1 - alpha)``, 1 in contact) from a fit of the feature
+    error by horizontal motion alone, instead of the full least squares ``J⁺ e`` (see
+    ``services.servo.ibvs.surface_inverse``)."""
 
     samples: dict[str, SampleTuning] = field(default_factory=_twin_tuning)
     default: SampleTuning = field(default_factory=SampleTuning)
@@ -130,6 +134,7 @@ class MixerConfig:
     descent_min_m_s: float = 0.002
     descent_gain_per_s: float = 1.5
     height_compensation: bool = True
+    surface_xy: bool = True
 
 
 @dataclass

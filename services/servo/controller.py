@@ -30,7 +30,7 @@ from common.errors import DrsError
 from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
 
 from .config import SEED_TUNING, SampleTuning, ServoConfig
-from .ibvs import Ibvs, feature_error, feedforward
+from .ibvs import Ibvs, feature_error, feedforward, surface_inverse
 from .jacobian import InverseJacobian
 from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
 
@@ -331,15 +331,18 @@ class ServoController:
         target, ff = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, np.zeros(3))
         e = feature_error(s, target)
         self._error = e
-        a_vs = self._scan_feedback(self.ibvs.action(j_inv, e, dt), j_inv)
         d = self.height.height_mm - tune.h_star_mm
         self._d_mm = d
+        j_vs = j_inv
         if self.cfg.mixer.height_compensation:
             a_hc = self.hc.action(self.height.height_mm, tune.h_star_mm, dt)
             beta = blend_weight(d, tune, self.cfg.mixer.beta_min)
+            if self.cfg.mixer.surface_xy:  # z is height compensation's: fit e horizontally in contact
+                j_vs = surface_inverse(j_inv, (1.0 - beta) / max(1.0 - tune.alpha, 1e-6))
         else:  # the seed's ablation: visual servo alone
             a_hc, beta = np.zeros(3), 1.0
         self._beta = beta
+        a_vs = self._scan_feedback(self.ibvs.action(j_vs, e, dt), j_inv)
         v = mix(a_vs, a_hc, beta) + ff  # the feed-forward is horizontal: height compensation owns z
         v = final_limit(limit_descent(v, d, self.cfg.mixer), self.cfg.ibvs.max_speed_m_s)
         self._filter_error(e, dt)

@@ -52,6 +52,26 @@ class Ibvs:
         return limit_norm(-self.pid.update(cart_err_m, dt_s, kp=lam), self.cfg.max_speed_m_s)
 
 
+def surface_inverse(j_inv: np.ndarray, weight: float) -> np.ndarray:
+    """``J⁺`` (3×4) with its horizontal rows blended towards the fit by horizontal motion alone.
+
+    The full least squares ``J⁺ e`` explains the difference between the tip's and the light's
+    errors by vertical motion (only the tip's image moves with z). In contact that difference
+    is measurement bias (the probe hides part of the light spot from the camera; the height
+    regressor's offset), and z belongs to height compensation, which holds it: the full fit
+    then rests with the light exactly on the target and the whole bias on the tip. Fitting ``e``
+    with horizontal motion only (``pinv(J[:, :2])``, ``J = pinv(J⁺)``) splits it between the two
+    features instead. ``weight`` 0 keeps ``J⁺``; 1 replaces its x and y rows; z is kept."""
+    j_inv = np.asarray(j_inv, float)
+    w = float(np.clip(weight, 0.0, 1.0))
+    if w <= 0.0:
+        return j_inv
+    xy = np.linalg.pinv(np.linalg.pinv(j_inv)[:, :2])
+    out = j_inv.copy()
+    out[:2] = (1.0 - w) * j_inv[:2] + w * xy
+    return out
+
+
 def feedforward(j_inv: np.ndarray, target_rate_px_s: np.ndarray) -> np.ndarray:
     """``J⁺ ṡ*`` for a target moving at ``target_rate_px_s`` (2,) px/s (both features follow it)."""
     r = np.asarray(target_rate_px_s, float)

@@ -4,9 +4,10 @@
   intensity, fingerprint) on batches of 1024 raw 2048-pixel spectra, one thread;
   ``process_single_per_s``: the same one spectrum at a time (what the service does per sample);
 - ``acquire_hz``: rate of the spectra the service published, from their arrival times (intervals
-  between the first and last arrival, wall clock; sim backend, FakeBus, recording on) while a driver thread publishes robot state at 200 Hz and truth at 30 Hz paced
-  at real time (``acquire_rtf``: the robot-time/wall-time ratio the driver achieved), for the
-  configured ``rate_hz``; ``acquire_robot_hz`` is the same from their stamps (robot clock); ``acquire_missed``
+  between the first and last arrival, wall clock; sim backend, FakeBus, recording on) while a
+  driver thread publishes robot state at 200 Hz and truth at 30 Hz paced at real time
+  (``acquire_rtf``: the robot-time/wall-time ratio the driver achieved), for the configured
+  ``rate_hz``; ``acquire_robot_hz`` is the same from their stamps (robot clock); ``acquire_missed``
   counts acquisitions due on the robot clock that were not published (0 when the service keeps up);
 - ``acquire_capacity_hz``: spectra per wall second when robot time is stepped as fast as the
   service keeps up (rate 1 kHz of robot time, single thread): the cost of one acquisition

@@ -5,22 +5,39 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from common.keys import Keys
 from common.mcap_log import McapLog
-from common.schemas import Features, Image, ServoStatus, SimTruth, Spectrum, Target
+from common.schemas import Features, Image, RobotState, ServoStatus, SimTruth, Spectrum, Target
 from drs_scan.recorder import COMPRESSED_IMAGE_SCHEMA, compressed_image_json
 from drs_scan.report import write_report
 
 
-def _record(path) -> None:
+def _record(path, earlier_epoch: bool = False) -> None:
+    """A session: scene frame, target, 10 s of truth/status/features/spectra. With
+    ``earlier_epoch``, first 12 s of a robot clock that was then reset (twin reset): junk truth,
+    features and robot states with stamps that overlap the line's."""
     k = Keys()
     start, end = np.array([200.0, 240.0]), np.array([400.0, 240.0])
     with McapLog(path) as rec:
+        log0 = 0
+        if earlier_epoch:
+            for i in range(120):
+                t_ns = int(i * 1e8)
+                rec.write_message(k.robot_state, RobotState(t_ns, i, [0.0] * 7, [0.0] * 7, [0.0, 0.0, 0.3],
+                                                            [0, 1, 0, 0], [0.0] * 3, [0.0] * 3, "servo"), log_time_ns=i)
+                rec.write_message(k.sim_truth, SimTruth(t_ns, i, [10.0, 10.0], [600.0, 20.0], [0.0, 0.0, 0.3],
+                                                        [0.0, 0.0, 0.0], 90.0, 0.0, False, ""), log_time_ns=i)
+                rec.write_message(k.features, Features(t_ns, i, [10.0, 10.0], [600.0, 20.0], [1, 0, 0, 1],
+                                                       [1, 0, 0, 1], True, True), log_time_ns=i)
+            log0 = 1000
+            rec.write_message(k.robot_state, RobotState(0, 0, [0.0] * 7, [0.0] * 7, [0.5, 0.0, 0.12],
+                                                        [0, 1, 0, 0], [0.0] * 3, [0.0] * 3, "servo"), log_time_ns=log0)
         img = Image.from_array(np.full((480, 640, 3), 90, np.uint8), stamp_ns=1, seq=0, camera="scene")
         rec.write(k.camera_scene, "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA,
-                  compressed_image_json(img, 80), log_time_ns=1)
-        rec.write_message(k.target, Target(start.tolist(), end.tolist(), 5.0, "L1", "lamb_liver"), log_time_ns=1)
+                  compressed_image_json(img, 80), log_time_ns=log0 + 1)
+        rec.write_message(k.target, Target(start.tolist(), end.tolist(), 5.0, "L1", "lamb_liver"), log_time_ns=log0 + 1)
         for i in range(1000):  # 10 s at 100 Hz: approach 2 s, scan 7 s, then done
             t_ns = int(i * 1e7)
             ts = t_ns / 1e9
@@ -29,20 +46,21 @@ def _record(path) -> None:
             px = start + frac * (end - start) + [0, 1.0]
             pos = [0.5 + frac * 0.035, 0.0, 0.1 - (0.0 if ts >= 2 else 0.01 * (2 - ts))]
             rec.write_message(k.sim_truth, SimTruth(t_ns, i, px.tolist(), (px - [0, 2]).tolist(), pos, pos,
-                                                    0.1, 0.2, True, "lamb_liver"), log_time_ns=i)
+                                                    0.1, 0.2, True, "lamb_liver"), log_time_ns=log0 + i)
             if i % 10 == 0:
-                rec.write_message(k.servo_status, ServoStatus(t_ns, i, stage, "L1"), log_time_ns=i)
+                rec.write_message(k.servo_status, ServoStatus(t_ns, i, stage, "L1"), log_time_ns=log0 + i)
             if i % 3 == 0:
                 rec.write_message(k.features, Features(t_ns, i, px.tolist(), px.tolist(), [1, 0, 0, 1],
-                                                       [1, 0, 0, 1], True, True), log_time_ns=i)
+                                                       [1, 0, 0, 1], True, True), log_time_ns=log0 + i)
             if stage == "scan" and i % 5 == 0:
                 wl = np.linspace(468, 720, 50)
                 rec.write_message(k.spectrum, Spectrum(t_ns, i, wl, 0.3 + 0.01 * np.sin(wl / 20), 0.3, "scan",
-                                                       "L1", pos, 20000, "sim"), log_time_ns=i)
+                                                       "L1", pos, 20000, "sim"), log_time_ns=log0 + i)
 
 
-def test_report_from_recording(tmp_path) -> None:
-    _record(tmp_path / "s.mcap")
+@pytest.mark.parametrize("earlier_epoch", [False, True], ids=["one-epoch", "after-a-twin-reset"])
+def test_report_from_recording(tmp_path, earlier_epoch: bool) -> None:
+    _record(tmp_path / "s.mcap", earlier_epoch)
     path = write_report(tmp_path / "s.mcap", tmp_path / "report", {"lamb_liver": 0.0})
     text = path.read_text()
     assert "Line `L1` on `lamb_liver`" in text and "in-contact success | yes" in text

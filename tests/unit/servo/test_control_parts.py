@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.servo.config import HeightPidConfig, IbvsConfig, MixerConfig, SampleTuning
-from services.servo.ibvs import Ibvs, adaptive_gain, feature_error, feedforward
+from services.servo.ibvs import Ibvs, adaptive_gain, feature_error, feedforward, surface_inverse
 from services.servo.jacobian.base import weighted_lls
 from services.servo.mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
 from services.servo.pid import Pid, PidGains, limit_norm
@@ -127,3 +127,20 @@ def test_mix_and_limits() -> None:
     assert v[2] == pytest.approx(-0.005) and v[0] == 0.005
     assert limit_descent(np.array([0.0, 0.0, 0.02]), 0.0, cfg)[2] == 0.02  # up is never limited
     assert np.linalg.norm(final_limit(np.array([0.03, 0.04, 0.0]), 0.01)) == pytest.approx(0.01)
+
+
+def test_surface_inverse_splits_a_tip_light_bias_instead_of_putting_it_on_the_tip() -> None:
+    """In contact the tip and light pixels move together horizontally; only the tip moves with z.
+    A perceived offset between them (bias) is explained by z in the full fit (light exactly on
+    target at rest, the whole offset on the tip), and split between them in the horizontal fit."""
+    j = np.array([[1000.0, 0.0, 0.0], [0.0, 800.0, 600.0], [1000.0, 0.0, 0.0], [0.0, 800.0, 0.0]])  # px/m
+    j_inv = np.linalg.pinv(j)
+    e = np.array([0.0, -1.4, 0.0, 0.0])  # tip 1.4 px above the target, light on it
+    full = j_inv @ e
+    assert abs(full[1]) < 1e-9 and full[2] < 0  # no horizontal correction: z "explains" it
+    surf = surface_inverse(j_inv, 1.0) @ e
+    assert surf[1] == pytest.approx(-0.7 / 800.0)  # move so both sit 0.7 px either side
+    assert surf[2] == pytest.approx(full[2])  # z row unchanged (height compensation owns it)
+    assert np.allclose(surface_inverse(j_inv, 0.0), j_inv)
+    half = surface_inverse(j_inv, 0.5) @ e
+    assert half[1] == pytest.approx(0.5 * surf[1])
