@@ -11,7 +11,7 @@ setup:
 	@bash scripts/setup.sh
 
 demo: setup
-	$(VENV)/drs demo --scripted --out runs/demo
+	$(VENV)/drs demo --out runs/demo
 
 test: setup
 	$(VENV)/python -m pytest -q $(foreach f,$(SYSTEM_FAULTS),--ignore=$(f))

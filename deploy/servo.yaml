@@ -76,6 +76,7 @@ stages:
   scan_along_gain: 0.3
   scan_lead_px: 0.0
   scan_abort_err_px: 60.0
+  scan_abort_after_s: 0.2
   scan_speed_kp: 0.5
   scan_speed_ki_per_s: 0.5
   scan_speed_filter_s: 0.3

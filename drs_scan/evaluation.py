@@ -50,6 +50,9 @@ SEED_TABLE_II = {  # RMSE ×1e-3, angle, σ_M ×1e-2, σ_A ×1e-2
     "rump_steak": (2.108, 0.119, 3.32, 3.35),
     "lamb_liver": (4.406, 0.222, 3.51, 3.32),
 }
+JACOBIAN_MODELS = {"analytic": "models/jacobian/analytic.npz", "kmeans-lls": "models/jacobian/kmeans_lls.npz",
+                   "gmm-lls": "models/jacobian/gmm_lls.npz"}
+"""The shipped model of each estimator (``models/jacobian``; servo refuses a file of another method)."""
 SEED_APPROACH = {"approach_time_s_median": 3.73, "approach_time_s_p90": 5.13, "approach_end_px": 1.29,
                  "success_rate": 0.85, "height_compensation_off_failures": "10/10"}
 
@@ -181,7 +184,9 @@ def run_campaign(cfg: EvalConfig) -> dict[str, Any]:
                 records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
             result["ablation"] = summary(records)
     for method in cfg.jacobian_methods if cfg.jacobian_trials else []:
-        with System(cfg, f"jacobian-{method}", f"--set jacobian.method={method}") as sys_:
+        model = JACOBIAN_MODELS.get(method, "")
+        with System(cfg, f"jacobian-{method}",
+                    f"--set jacobian.method={method} --set jacobian.model_path={model}") as sys_:
             records = []
             for sample in cfg.samples:
                 n = max(1, cfg.jacobian_trials // len(cfg.samples))

@@ -66,6 +66,9 @@ class TrialConfig:
     """Wall time to wait for perception outputs after a placement."""
     trial_timeout_s: float = 300.0
     """Wall time one trial may take before the system is declared stuck (ClientError)."""
+    line_px: list[float] = field(default_factory=list)
+    """A fixed line ``[u1, v1, u2, v2]`` (scene pixels) for every trial instead of the planned
+    ones; the start poses are still drawn (around the planned line starts, on the sample)."""
 
 
 @dataclass
@@ -296,8 +299,13 @@ class TrialRunner:
     def run_one(self, plan: TrialPlan, h_star_mm: float) -> TrialRecord:
         """Run one planned trial (see the module docstring)."""
         c = self.client
-        start_px = c.surface_pixel(*plan.start_xy_m)
-        end_px = c.surface_pixel(*plan.end_xy_m)
+        if self.cfg.line_px:
+            if len(self.cfg.line_px) != 4:
+                raise ValueError(f"line_px needs 4 numbers (u1, v1, u2, v2), got {self.cfg.line_px}")
+            start_px, end_px = np.asarray(self.cfg.line_px[:2], float), np.asarray(self.cfg.line_px[2:], float)
+        else:
+            start_px = c.surface_pixel(*plan.start_xy_m)
+            end_px = c.surface_pixel(*plan.end_xy_m)
         self._wait_servo_idle()
         placed = c.robot("place", x_m=plan.pose_xy_m[0], y_m=plan.pose_xy_m[1], height_mm=plan.pose_height_mm)
         self._wait_perception(int(placed["time_ns"]))

@@ -16,6 +16,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ablation-trials", type=int, default=None, help="height compensation off (default 10)")
     p.add_argument("--jacobian-trials", type=int, default=None, help="per other estimator (default 10)")
     p.add_argument("--perception", choices=["real", "oracle"], default=None)
+    p.add_argument("--line", default=None, metavar="U1,V1,U2,V2",
+                   help="one fixed line (scene pixels) for every trial (default: random lines per trial)")
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--report", default=None, metavar="DIR")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override an EvalConfig field")
@@ -30,6 +32,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None:
             data[name] = value
+    if args.line:
+        try:
+            line = [float(v) for v in args.line.split(",")]
+        except ValueError:
+            line = []
+        if len(line) != 4:
+            raise SystemExit(f"drs eval: --line wants U1,V1,U2,V2 (four numbers), got {args.line!r}")
+        data["trial"] = {"line_px": line}
     cfg = from_dict(EvalConfig, apply_overrides(data, args.set))
     result = run_campaign(cfg)
     print(write_outputs(result, args.json, args.report))

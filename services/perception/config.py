@@ -103,7 +103,7 @@ class KalmanConfig:
     init_vel_sigma_px_s: float = 50.0
     init_vel_sigma_mm_s: float = 10.0
     gate_sigma: float = 6.0
-    reinit_after: int = 3
+    reinit_after: int = 8
 
 
 @dataclass

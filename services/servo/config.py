@@ -154,7 +154,8 @@ class StageConfig:
     scan_gain_scale: float = 0.5  # visual-servo feedback gain during the scan, relative to the approach
     scan_along_gain: float = 0.3  # weight of the along-line (Cartesian) part of that feedback
     scan_lead_px: float = 0.0  # the image target leads the tip's progress along the line by this
-    scan_abort_err_px: float = 60.0  # tracking error that aborts a scan
+    scan_abort_err_px: float = 60.0  # tracking error that aborts a scan ...
+    scan_abort_after_s: float = 0.2  # ... when it lasts this long (a glitch of one feature frame does not)
     scan_speed_kp: float = 0.5  # speed loop on the feed-forward's scale (per unit relative error)
     scan_speed_ki_per_s: float = 0.5
     scan_speed_filter_s: float = 0.3  # low-pass on the measured tip speed

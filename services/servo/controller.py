@@ -75,6 +75,7 @@ class ScanState:
     end_since_ns: int | None = None
     advanced_ns: int | None = None  # last robot time the progress grew by 1 px
     advanced_px: float = 0.0  # the progress then
+    off_line_since_ns: int | None = None  # tracking error above scan_abort_err_px since
 
 
 class ServoController:
@@ -445,8 +446,13 @@ class ServoController:
                 self.abort(f"approach timed out after {elapsed:.1f} s")
             return
         sc = self._scan
-        if max(err_tip, err_light) > c.scan_abort_err_px:
-            self.abort(f"scan tracking error {max(err_tip, err_light):.1f} px")
+        if max(err_tip, err_light) <= c.scan_abort_err_px:
+            sc.off_line_since_ns = None
+        elif sc.off_line_since_ns is None:
+            sc.off_line_since_ns = now
+        if sc.off_line_since_ns is not None and age_s(now, sc.off_line_since_ns) >= c.scan_abort_after_s:
+            self.abort(f"scan tracking error {max(err_tip, err_light):.1f} px for "
+                       f"{age_s(now, sc.off_line_since_ns):.2f} s")
             return
         if sc.advanced_ns is None or sc.sigma_px >= sc.advanced_px + 1.0:
             sc.advanced_ns, sc.advanced_px = now, sc.sigma_px

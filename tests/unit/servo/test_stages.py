@@ -253,8 +253,16 @@ def test_the_target_never_moves_back_along_the_line(fd: Feeder) -> None:
 def test_scan_tracking_error_aborts(fd: Feeder) -> None:
     fd.submit()
     fd.run(0.5)
+    assert fd.stage == Stage.SCAN
+    on_line = list(fd.s)
     fd.s = [320.0, 320.0, 320.0, 320.0]  # 80 px off the line
+    for _ in range(3):  # a glitch of 3 feature frames (0.1 s) is not a lost track
+        fd.step()
+    assert fd.stage == Stage.SCAN
+    fd.s = on_line
     fd.step()
+    fd.s = [320.0, 320.0, 320.0, 320.0]
+    fd.run(0.25)  # persists past scan_abort_after_s (0.2 s)
     assert fd.stage == Stage.RETRACT and "tracking error" in fd.ctl.reason
 
 
