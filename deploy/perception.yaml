@@ -25,5 +25,6 @@ kalman:
   init_vel_sigma_px_s: 50.0
   init_vel_sigma_mm_s: 10.0
   gate_sigma: 6.0           # Mahalanobis gate (0: off)
-  reinit_after: 8           # rejections in a row that restart a track at the new measurement
-                            # (a detector glitch of a few frames is ignored; a placement re-inits in ~0.27 s)
+  reinit_after: 5           # rejections in a row that restart a track at the new measurement
+                            # (a detector glitch of a few frames is ignored)
+  max_extrapolation_s: 0.15 # predictions hold beyond this past the last accepted measurement

@@ -18,7 +18,7 @@ from common import codec
 from common.bus import Bus, Inbox
 from common.errors import DrsError, QueryError
 from common.keys import Keys
-from common.schemas import Request, SimTruth
+from common.schemas import Features, Height, Request, SimTruth
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -66,6 +66,17 @@ class SystemClient:
             if msg is not None and cond(msg):
                 return msg
         raise ClientError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+    def wait_perception_locked(self, features: Inbox, height: Inbox, after_ns: int, timeout_s: float) -> None:
+        """Wait until perception has locked on after a change of scene (a placement, a reset):
+        a measured (not predicted) Features message with both tip and light valid, and a valid
+        Height, stamped at or after ``after_ns`` (robot time). A line sent before that would start
+        on features that are still re-initialising their tracks."""
+        self.wait_message(features, Features,
+                          lambda f: f.stamp_ns >= after_ns and f.tip_valid and f.light_valid and not f.predicted,
+                          timeout_s, "perception to lock on (valid measured features)")
+        self.wait_message(height, Height, lambda h: h.stamp_ns >= after_ns and h.valid, timeout_s,
+                          "a valid contact height")
 
     # ---------------------------------------------------------------- twin only (truth)
 

@@ -157,8 +157,11 @@ def run_scan(cfg: DemoConfig) -> Path:
             else:
                 start, end = default_line(client, centre, cfg.line_length_mm)
             off = np.asarray(cfg.start_offset_mm) / 1000.0
-            client.robot("place", x_m=centre[0] - cfg.line_length_mm / 2000 + off[0], y_m=centre[1] + off[1],
-                         height_mm=cfg.start_height_mm)
+            features_box = bus.subscribe(keys.features, capacity=64)
+            height_box = bus.subscribe(keys.height, capacity=64)
+            placed = client.robot("place", x_m=centre[0] - cfg.line_length_mm / 2000 + off[0],
+                                  y_m=centre[1] + off[1], height_mm=cfg.start_height_mm)
+            client.wait_perception_locked(features_box, height_box, int(placed["time_ns"]), 60.0)
             status_box = bus.subscribe(keys.servo_status, capacity=256)
             line_id = f"demo-{cfg.sample}-{cfg.seed}"
             bus.publish(keys.target, Target(start.tolist(), end.tolist(), cfg.speed_mm_s, line_id, cfg.sample))

@@ -71,6 +71,8 @@ class EvalConfig:
     perception: str = "real"  # "real" (trained networks) or "oracle" (truth + noise, for servo work)
     real_time_factor: float = 0.0
     run_dir: str = "runs/eval"
+    ports: dict[str, int] = field(default_factory=dict)
+    """Zenoh listen port per service (empty: deploy/launch.yaml's)."""
     trial: TrialConfig = field(default_factory=TrialConfig)
 
     def trials_for(self, sample: str) -> int:
@@ -95,6 +97,7 @@ class System:
         lcfg = launch.load_launch_config()
         lcfg.run_dir = str(Path(cfg.run_dir) / name)
         lcfg.services = ["robot_io", perception, "servo", "spectro", "recorder"]
+        lcfg.ports = {**lcfg.ports, **cfg.ports}
         robot_args = f"--set real_time_factor={cfg.real_time_factor}"
         if cfg.perception != "real":
             robot_args += " --set scene.enabled=false --set wrist.enabled=false"

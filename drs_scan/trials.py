@@ -35,7 +35,7 @@ import numpy as np
 
 from common.bus import Inbox
 from common.clock import NS_PER_S
-from common.schemas import Features, Height, RobotState, ServoStatus, SimTruth, Stage, Target
+from common.schemas import RobotState, ServoStatus, SimTruth, Stage, Target
 
 from .client import ClientError, SystemClient
 from .metrics import TrialResult, TrialSeries, score_trial, summarise
@@ -286,10 +286,8 @@ class TrialRunner:
         return out
 
     def _wait_perception(self, after_ns: int) -> None:
-        """Wait for features and height stamped at or after ``after_ns`` (robot time)."""
-        c, t = self.client, self.cfg.ready_timeout_s
-        c.wait_message(self.features, Features, lambda f: f.stamp_ns >= after_ns, t, "features after the placement")
-        c.wait_message(self.height, Height, lambda h: h.stamp_ns >= after_ns, t, "height after the placement")
+        """Wait for perception to lock on after the placement at ``after_ns`` (robot time)."""
+        self.client.wait_perception_locked(self.features, self.height, after_ns, self.cfg.ready_timeout_s)
 
     def _wait_servo_idle(self) -> None:
         """Wait until servo accepts targets (idle, done or aborted)."""

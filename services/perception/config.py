@@ -33,6 +33,8 @@ class LightSpec:
     width_mult: float = 0.125
     crop_hw: list[int] = field(default_factory=lambda: [128, 96])
     crop_offset_px: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    input_norm: bool = False
+    """Standardise each crop per channel inside the network (see ``UNetResNet34``)."""
 
 
 @dataclass
@@ -92,7 +94,8 @@ class KalmanConfig:
     ``accel_*`` is the white-noise acceleration density (px/s² or mm/s²) driving the process
     noise; ``meas_sigma_*`` the measurement standard deviation; ``gate_sigma`` the Mahalanobis
     gate (0 = off) beyond which a measurement is rejected, ``reinit_after`` rejections in a row
-    restart the filter at the new measurement.
+    restart the filter at the new measurement; predictions go at most ``max_extrapolation_s``
+    past the last accepted measurement (then hold).
     """
 
     accel_px_s2: float = 400.0
@@ -103,7 +106,8 @@ class KalmanConfig:
     init_vel_sigma_px_s: float = 50.0
     init_vel_sigma_mm_s: float = 10.0
     gate_sigma: float = 6.0
-    reinit_after: int = 8
+    reinit_after: int = 5
+    max_extrapolation_s: float = 0.15
 
 
 @dataclass

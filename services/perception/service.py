@@ -121,7 +121,8 @@ class PerceptionService:
         self.scene_slot, self.wrist_slot = Slot(self._cv), Slot(self._cv)
         self._state = threading.Lock()
         k = cfg.kalman
-        track_kw = dict(gate_sigma=k.gate_sigma, reinit_after=k.reinit_after, timeout_s=cfg.lost_timeout_s)
+        track_kw = dict(gate_sigma=k.gate_sigma, reinit_after=k.reinit_after, timeout_s=cfg.lost_timeout_s,
+                        max_extrapolation_s=k.max_extrapolation_s)
         self.tip = Track(
             2,
             accel=k.accel_px_s2,

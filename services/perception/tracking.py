@@ -38,7 +38,11 @@ class Track:
     ``accel`` is the standard deviation of the white-noise acceleration (units/s²),
     ``meas_sigma`` the measurement standard deviation (units), ``init_vel_sigma`` the initial
     velocity uncertainty. Measurements further than ``gate_sigma`` (Mahalanobis) from the
-    prediction are rejected; ``reinit_after`` rejections in a row restart the track there.
+    prediction are rejected and leave the filter as it was (the next measurement is gated
+    against the prediction from the last accepted one, whose uncertainty has grown meanwhile);
+    ``reinit_after`` rejections in a row restart the track there. :meth:`estimate` extrapolates
+    at most ``max_extrapolation_s`` past the last accepted measurement (then holds): a velocity
+    estimated from sparse measurements must not carry the output away while the networks lag.
     """
 
     def __init__(
@@ -51,6 +55,7 @@ class Track:
         gate_sigma: float = 0.0,
         reinit_after: int = 3,
         timeout_s: float = 0.3,
+        max_extrapolation_s: float = 0.15,
     ) -> None:
         self.dim = dim
         self.accel = accel
@@ -59,6 +64,7 @@ class Track:
         self.gate_sigma = gate_sigma
         self.reinit_after = reinit_after
         self.timeout_ns = int(timeout_s * NS_PER_S)
+        self.max_extrapolation_s = max_extrapolation_s
         self.kf = KalmanFilter(dim_x=2 * dim, dim_z=dim)
         self.kf.H = np.zeros((dim, 2 * dim))
         for i in range(dim):
@@ -112,9 +118,8 @@ class Track:
             self.stale += 1
             return False
         f, q = self._matrices((stamp_ns - self.stamp_ns) / NS_PER_S)
-        self.kf.predict(F=f, Q=q)
-        self.stamp_ns = stamp_ns
-        if self.gate_sigma > 0 and self._mahalanobis(zv) > self.gate_sigma:
+        x, p = f @ self.kf.x, f @ self.kf.P @ f.T + q
+        if self.gate_sigma > 0 and self._mahalanobis(zv, x, p) > self.gate_sigma:
             self.rejected += 1
             self.rejected_in_row += 1
             if self.rejected_in_row >= self.reinit_after:
@@ -122,14 +127,16 @@ class Track:
                 self._init(stamp_ns, zv)
                 return True
             return False
+        self.kf.x, self.kf.P = x, p
+        self.stamp_ns = stamp_ns
         self.kf.update(zv.reshape(self.dim, 1))
         self.last_meas_ns = stamp_ns
         self.rejected_in_row = 0
         return True
 
-    def _mahalanobis(self, z: np.ndarray) -> float:
-        y = z.reshape(self.dim, 1) - self.kf.H @ self.kf.x
-        s = self.kf.H @ self.kf.P @ self.kf.H.T + self.kf.R
+    def _mahalanobis(self, z: np.ndarray, x: np.ndarray, p: np.ndarray) -> float:
+        y = z.reshape(self.dim, 1) - self.kf.H @ x
+        s = self.kf.H @ p @ self.kf.H.T + self.kf.R
         return float(np.sqrt((y.T @ np.linalg.solve(s, y)).item()))
 
     def valid_at(self, stamp_ns: int) -> bool:
@@ -147,7 +154,7 @@ class Track:
         valid = self.valid_at(stamp_ns)
         x, p = self.kf.x, self.kf.P
         if valid and stamp_ns > self.stamp_ns:
-            f, q = self._matrices((stamp_ns - self.stamp_ns) / NS_PER_S)
+            f, q = self._matrices(min((stamp_ns - self.stamp_ns) / NS_PER_S, self.max_extrapolation_s))
             x, p = f @ x, f @ p @ f.T + q
         idx = np.arange(0, 2 * self.dim, 2)
         return Estimate(stamp_ns, x[idx, 0].copy(), p[np.ix_(idx, idx)].copy(), valid)

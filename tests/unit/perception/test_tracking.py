@@ -83,3 +83,26 @@ def test_dt_comes_from_irregular_stamps() -> None:
         t.update(stamp, (50.0 * stamp / 1e9, 0.0))
     ahead = t.estimate(stamp + 100 * MS)
     assert abs(ahead.pos[0] - 50.0 * (stamp + 100 * MS) / 1e9) < 0.3
+
+
+def test_a_rejected_measurement_leaves_the_filter_where_it_was() -> None:
+    t = _track()
+    for k in range(10):
+        t.update(k * 33 * MS, (100.0 + k, 50.0))
+    x, p, stamp = t.kf.x.copy(), t.kf.P.copy(), t.stamp_ns
+    assert not t.update(10 * 33 * MS, (300.0, 50.0))  # a glitch far outside the gate
+    assert np.array_equal(t.kf.x, x) and np.array_equal(t.kf.P, p) and t.stamp_ns == stamp
+    assert t.update(11 * 33 * MS, (111.0, 50.0))  # the track goes on from the last accepted one
+
+
+def test_prediction_holds_after_max_extrapolation() -> None:
+    """Sparse measurements of a fast motion: the output never runs further than the velocity
+    times max_extrapolation_s past the last accepted measurement."""
+    t = _track(max_extrapolation_s=0.1)
+    for k in range(10):
+        t.update(k * 33 * MS, (100.0 + 3.0 * k, 50.0))  # ~90 px/s
+    last = 9 * 33 * MS
+    near, far = t.estimate(last + 100 * MS), t.estimate(last + 280 * MS)
+    assert near is not None and far is not None and far.valid
+    assert np.allclose(far.pos, near.pos)  # held, not extrapolated another 0.18 s
+    assert 127.0 + 5.0 < near.pos[0] < 127.0 + 13.0  # ~0.1 s × 90 px/s ahead of the last one
