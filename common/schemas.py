@@ -153,7 +153,8 @@ class Features:
 @dataclass
 class Height:
     """Contact height of the probe tip, perception → servo (mm; 0 = standard contact plane,
-    negative = pressed in). ``stamp_ns`` is the source wrist image's stamp."""
+    negative = pressed in). ``stamp_ns`` is the source wrist image's stamp. ``predicted``: the
+    filter's prediction for this frame, not a fused network measurement of it."""
 
     SCHEMA: ClassVar[str] = "drs.Height"
     VERSION: ClassVar[int] = 1
@@ -162,6 +163,7 @@ class Height:
     height_mm: float
     sigma_mm: float
     valid: bool
+    predicted: bool = False
 
 
 @dataclass

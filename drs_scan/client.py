@@ -70,13 +70,13 @@ class SystemClient:
     def wait_perception_locked(self, features: Inbox, height: Inbox, after_ns: int, timeout_s: float) -> None:
         """Wait until perception has locked on after a change of scene (a placement, a reset):
         a measured (not predicted) Features message with both tip and light valid, and a valid
-        Height, stamped at or after ``after_ns`` (robot time). A line sent before that would start
+        measured Height, stamped at or after ``after_ns`` (robot time). A line sent before that would start
         on features that are still re-initialising their tracks."""
         self.wait_message(features, Features,
                           lambda f: f.stamp_ns >= after_ns and f.tip_valid and f.light_valid and not f.predicted,
                           timeout_s, "perception to lock on (valid measured features)")
-        self.wait_message(height, Height, lambda h: h.stamp_ns >= after_ns and h.valid, timeout_s,
-                          "a valid contact height")
+        self.wait_message(height, Height, lambda h: h.stamp_ns >= after_ns and h.valid and not h.predicted,
+                          timeout_s, "a valid measured contact height")
 
     # ---------------------------------------------------------------- twin only (truth)
 

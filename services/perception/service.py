@@ -323,7 +323,7 @@ class PerceptionService:
                 stamp_ns, lambda seq: self._features(stamp_ns, seq, predicted), predicted=predicted
             ):
                 self.counts["features_predicted" if predicted else "features_measured"] += 1
-        elif self.height_out.emit(stamp_ns, lambda seq: self._height(stamp_ns, seq), predicted=predicted):
+        elif self.height_out.emit(stamp_ns, lambda seq: self._height(stamp_ns, seq, predicted), predicted=predicted):
             self.counts["height_predicted" if predicted else "height_measured"] += 1
         if self._stats_rate.due(stamp_ns) and self.counts["scene_frames"] > 1:
             log.info("perception stats: %s", self.stats())
@@ -348,12 +348,13 @@ class PerceptionService:
             light_area_px=area if light_valid else 0.0,
         )
 
-    def _height(self, stamp_ns: int, seq: int) -> Height:
+    def _height(self, stamp_ns: int, seq: int, predicted: bool) -> Height:
         with self._state:
             est = self.height.estimate(stamp_ns)
         if est is None:
-            return Height(stamp_ns, seq, 0.0, 0.0, False)
-        return Height(stamp_ns, seq, float(est.pos[0]), float(np.sqrt(max(est.cov[0, 0], 0.0))), est.valid)
+            return Height(stamp_ns, seq, 0.0, 0.0, False, predicted)
+        return Height(stamp_ns, seq, float(est.pos[0]), float(np.sqrt(max(est.cov[0, 0], 0.0))), est.valid,
+                      predicted)
 
 
 def _unpack2(est: Estimate | None) -> tuple[list[float], list[float], bool]:

@@ -40,7 +40,8 @@ class Track:
     velocity uncertainty. Measurements further than ``gate_sigma`` (Mahalanobis) from the
     prediction are rejected and leave the filter as it was (the next measurement is gated
     against the prediction from the last accepted one, whose uncertainty has grown meanwhile);
-    ``reinit_after`` rejections in a row restart the track there. :meth:`estimate` extrapolates
+    ``reinit_after`` rejections in a row restart the track there, and so does the first
+    measurement after the track was lost (none accepted for ``timeout_s``). :meth:`estimate` extrapolates
     at most ``max_extrapolation_s`` past the last accepted measurement (then holds): a velocity
     estimated from sparse measurements must not carry the output away while the networks lag.
     """
@@ -111,8 +112,8 @@ class Track:
         if not np.all(np.isfinite(zv)):
             self.rejected += 1
             return False
-        if self.stamp_ns is None:
-            self._init(stamp_ns, zv)
+        if self.stamp_ns is None or (self.last_meas_ns is not None and stamp_ns - self.last_meas_ns > self.timeout_ns):
+            self._init(stamp_ns, zv)  # new, or lost: a velocity from across the gap would be invented
             return True
         if stamp_ns < self.stamp_ns:
             self.stale += 1

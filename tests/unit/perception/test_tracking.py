@@ -106,3 +106,13 @@ def test_prediction_holds_after_max_extrapolation() -> None:
     assert near is not None and far is not None and far.valid
     assert np.allclose(far.pos, near.pos)  # held, not extrapolated another 0.18 s
     assert 127.0 + 5.0 < near.pos[0] < 127.0 + 13.0  # ~0.1 s × 90 px/s ahead of the last one
+
+
+def test_a_lost_track_restarts_without_a_velocity_from_across_the_gap() -> None:
+    t = _track()
+    for k in range(10):
+        t.update(k * 33 * MS, (100.0, 50.0))
+    last = 9 * 33 * MS
+    assert t.update(last + 400 * MS, (60.0, 50.0))  # after 0.4 s (> timeout 0.3 s), 40 px away
+    est = t.estimate(last + 500 * MS)
+    assert est is not None and np.allclose(est.pos, (60.0, 50.0))  # no -100 px/s carried on
