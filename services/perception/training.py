@@ -621,6 +621,8 @@ def train(task: str, cfg: TrainConfig) -> dict[str, Any]:
     report.update(
         {
             "task": task,
+            "command": cfg.command,
+            "init_from": cfg.init_from,
             "path": str(path),
             "spec": vars(spec),
             "params": sum(p.numel() for p in model.parameters()),
