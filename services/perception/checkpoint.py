@@ -40,7 +40,7 @@ def build(kind: str, spec: Any) -> nn.Module:
     if kind in ("tip", "tip_fine"):
         return TipDetector(width_mult=spec.width_mult, depth_mult=spec.depth_mult, head_stride=spec.head_stride)
     if kind == "light":
-        return UNetResNet34(width_mult=spec.width_mult)
+        return UNetResNet34(width_mult=spec.width_mult, input_norm=spec.input_norm)
     if kind == "height":
         return resnet50_height(spec.width_mult)
     if kind == "spectral":

@@ -34,10 +34,16 @@ class DecoderStage(nn.Module):
 
 
 class UNetResNet34(nn.Module):
-    """Binary segmenter: (N, in_ch, H, W) image in [0, 1] → (N, 1, H, W) logits (H, W divisible by 32)."""
+    """Binary segmenter: (N, in_ch, H, W) image in [0, 1] → (N, 1, H, W) logits (H, W divisible by 32).
 
-    def __init__(self, *, width_mult: float = 1.0, in_ch: int = 3, layers: tuple[int, ...] = (3, 4, 6, 3)) -> None:
+    ``input_norm``: standardise each input image per channel (zero mean, unit std over the
+    image) before the encoder, so the segmentation depends on contrast, not on the tissue's
+    brightness or tint (a darker sample than any seen in training gives the same input)."""
+
+    def __init__(self, *, width_mult: float = 1.0, in_ch: int = 3, layers: tuple[int, ...] = (3, 4, 6, 3),
+                 input_norm: bool = False) -> None:
         super().__init__()
+        self.input_norm = input_norm
         self.encoder = ResNetEncoder(block="basic", layers=layers, width_mult=width_mult, in_ch=in_ch)
         enc = self.encoder.out_channels  # stem(/2), l1(/4), l2(/8), l3(/16), l4(/32)
         dec = [scaled(c, width_mult) for c in DECODER_CHANNELS]
@@ -50,6 +56,9 @@ class UNetResNet34(nn.Module):
         self.head = nn.Conv2d(cin, 1, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.input_norm:
+            mean = x.mean(dim=(2, 3), keepdim=True)
+            x = (x - mean) / (x.std(dim=(2, 3), keepdim=True) + 0.02)
         feats = self.encoder(x)
         y = feats[-1]
         skips: list[torch.Tensor | None] = [feats[3], feats[2], feats[1], feats[0], None]
