@@ -21,6 +21,7 @@ test-faults: setup
 
 lint: setup
 	$(VENV)/ruff check common services drs_scan tests benchmarks
+	$(VENV)/mypy common services drs_scan
 
 bench: setup
 	$(VENV)/drs bench robot-io --json docs/bench/robot_io.json

@@ -548,7 +548,10 @@ class TwinDataGenerator:
         from services.perception.dataset import WristSet, save_wrist
 
         per_episode = 40
-        images, heights, names, spectra = [], [], [], []
+        images: list[np.ndarray] = []
+        heights: list[float] = []
+        names: list[str] = []
+        spectra: list[np.ndarray] = []
         bar = tqdm(total=n, desc=f"wrist {split}")
         ep = 0
         while len(images) < n:

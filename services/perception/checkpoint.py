@@ -78,7 +78,7 @@ def load(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Any, dict[st
     kind = ckpt.get("kind")
     if kind not in SPEC_TYPES:
         raise ConfigError(f"{p}: unknown network kind {kind!r}")
-    spec = from_dict(SPEC_TYPES[kind], ckpt["spec"])
+    spec: TipSpec | LightSpec | HeightSpec | SpectralSpec = from_dict(SPEC_TYPES[kind], ckpt["spec"])
     model = build(kind, spec)
     try:
         model.load_state_dict(ckpt["state_dict"])

@@ -105,7 +105,9 @@ class SceneWriter:
     def close(self, shape_hw: tuple[int, int]) -> int:
         """Write labels.npz; returns the number of frames."""
         n = len(self.masks)
-        arrays = {
+        # Any: mypy checks the values of a ** mapping against every keyword of savez_compressed,
+        # its allow_pickle: bool included.
+        arrays: dict[str, Any] = {
             k: np.asarray(v, dtype=np.float32 if k not in ("sample", "tip_visible") else None)
             for k, v in self.rows.items()
         }
@@ -167,7 +169,7 @@ def save_wrist(root: str | Path, split: str, ws: WristSet) -> Path:
     """Write ``root/wrist/<split>.npz``."""
     path = Path(root) / "wrist" / f"{split}.npz"
     path.parent.mkdir(parents=True, exist_ok=True)
-    extra = {}
+    extra: dict[str, Any] = {}  # Any: see SceneWriter.close (savez_compressed's allow_pickle: bool)
     if ws.spectra is not None and ws.wavelength_nm is not None:
         extra = {
             "spectra": ws.spectra.astype(np.float32),

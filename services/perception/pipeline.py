@@ -102,7 +102,7 @@ def largest_blob(
     """Post-process a probability map: threshold, morphological opening with an elliptical
     ``open_px`` kernel, keep the largest 8-connected component. Returns its centre of mass
     (x, y) in map pixels (None if smaller than ``min_area_px``), its area and its mask."""
-    mask = (prob >= threshold).astype(np.uint8)
+    mask: np.ndarray = (prob >= threshold).astype(np.uint8)
     if open_px > 1:
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (open_px, open_px))
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)

@@ -21,7 +21,7 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 import cv2
 import numpy as np
@@ -42,6 +42,15 @@ log = logging.getLogger(__name__)
 
 NO_ESTIMATE = (0.0, 0.0)
 RESET_BACKWARDS_S = 1.0
+
+
+class _TrackOptions(TypedDict):
+    """The :class:`Track` keyword arguments the three tracks share."""
+
+    gate_sigma: float
+    reinit_after: int
+    timeout_s: float
+    max_extrapolation_s: float
 
 
 @dataclass
@@ -121,8 +130,12 @@ class PerceptionService:
         self.scene_slot, self.wrist_slot = Slot(self._cv), Slot(self._cv)
         self._state = threading.Lock()
         k = cfg.kalman
-        track_kw = dict(gate_sigma=k.gate_sigma, reinit_after=k.reinit_after, timeout_s=cfg.lost_timeout_s,
-                        max_extrapolation_s=k.max_extrapolation_s)
+        track_kw: _TrackOptions = dict(
+            gate_sigma=k.gate_sigma,
+            reinit_after=k.reinit_after,
+            timeout_s=cfg.lost_timeout_s,
+            max_extrapolation_s=k.max_extrapolation_s,
+        )
         self.tip = Track(
             2,
             accel=k.accel_px_s2,

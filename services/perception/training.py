@@ -331,7 +331,7 @@ def train_tip(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any
         for sel in _epoch_index(rng, len(xs), cfg.batch_size, steps):
             imgs, pts, boxes = xs[sel].copy(), ps[sel].copy(), bs[sel].copy()
             for k in range(len(sel)):
-                dx, dy = (int(v) for v in rng.integers(-max_shift, max_shift + 1, 2))
+                dx, dy = (int(v) for v in rng.integers(-int(max_shift), int(max_shift) + 1, 2))
                 imgs[k] = _shift(imgs[k], dx, dy)
                 pts[k] += (dx, dy)
                 boxes[k] += (dx, dy, dx, dy)
@@ -362,7 +362,7 @@ def train_tip(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any
 
 def _shift(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
     """Translate an image by (dx, dy) pixels, filling with edge pixels."""
-    m = np.float32([[1, 0, dx], [0, 1, dy]])
+    m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
     return cv2.warpAffine(img, m, (img.shape[1], img.shape[0]), borderMode=cv2.BORDER_REPLICATE)
 
 

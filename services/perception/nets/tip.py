@@ -219,7 +219,8 @@ def detector_loss(
     """Objectness BCE (mean over negative cells + ``obj_pos_weight`` × mean over positive cells)
     + L1 on the point offset and log box distances of the positive cells. Returns the total
     and its parts (for logging)."""
-    obj_t, pos, off_t, ltrb_t = build_targets(points.cpu(), boxes.cpu(), present.cpu(), out.shape[-2:], stride)
+    grid_hw = (out.shape[-2], out.shape[-1])
+    obj_t, pos, off_t, ltrb_t = build_targets(points.cpu(), boxes.cpu(), present.cpu(), grid_hw, stride)
     obj_t, pos, off_t, ltrb_t = (t.to(out.device) for t in (obj_t, pos, off_t, ltrb_t))
     bce = F.binary_cross_entropy_with_logits(out[:, 0], obj_t, reduction="none")
     neg = ~pos
