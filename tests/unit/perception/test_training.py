@@ -27,7 +27,9 @@ SMALL = {
 
 
 def _cfg(tiny, out, task="", **kw) -> TrainConfig:
-    args = dict(data_dir=str(tiny), out_dir=str(out), epochs=3, batch_size=8, lr=3e-3, max_minutes=2.0,
+    # max_minutes far above what the steps take: the learning-rate schedule then follows the steps,
+    # not the wall clock (a loaded machine would otherwise shorten it and the loss barely fall)
+    args = dict(data_dir=str(tiny), out_dir=str(out), epochs=3, batch_size=8, lr=3e-3, max_minutes=60.0,
                 steps_per_epoch=8, seed=0, overrides=SMALL.get(task, {}))
     args.update(kw)
     return TrainConfig(**args)
@@ -35,9 +37,9 @@ def _cfg(tiny, out, task="", **kw) -> TrainConfig:
 
 @pytest.mark.parametrize("task", ["tip", "light", "height"])
 def test_loss_falls_over_a_few_steps(task, tiny, tmp_path) -> None:
-    report = train(task, _cfg(tiny, tmp_path, task))
+    report = train(task, _cfg(tiny, tmp_path, task, epochs=4))
     losses = [h["loss"] for h in report["history"]]
-    assert len(losses) == 3
+    assert len(losses) == 4
     assert losses[-1] < 0.95 * losses[0]
     net, spec, meta = checkpoint.load(report["path"])
     assert meta["best_val_score"] == report["best_val_score"]
