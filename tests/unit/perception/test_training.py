@@ -70,3 +70,26 @@ def test_metrics_helpers() -> None:
     assert dice_jaccard(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == (1.0, 1.0)
     m = height_metrics(np.array([0.1, 10.0, -4.0]), np.array([0.0, 12.0, -4.5]))
     assert m["mae_mm_near"] == pytest.approx(0.3) and m["mae_mm"] == pytest.approx((0.1 + 2 + 0.5) / 3)
+
+
+@pytest.mark.parametrize("kind", ["tip", "light", "height"])
+def test_fused_networks_give_the_same_outputs(kind) -> None:
+    import torch
+
+    from services.perception.checkpoint import SPEC_TYPES, build
+    from services.perception.pipeline import fuse_for_inference
+
+    torch.manual_seed(0)
+    net = build(kind, SPEC_TYPES[kind]()).eval()
+    for m in net.modules():  # non-trivial batch-norm statistics, so the folding matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    x = torch.rand(2, 1 if kind == "height" else 3, 64, 64)
+    fused = fuse_for_inference(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    with torch.inference_mode():
+        a, b = net(x), fused(x)
+    for u, v in zip(a if isinstance(a, (tuple, list)) else [a], b if isinstance(b, (tuple, list)) else [b],
+                    strict=True):
+        assert torch.allclose(u, v, atol=1e-4, rtol=1e-4)
