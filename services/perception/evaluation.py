@@ -97,6 +97,7 @@ def evaluate_wrist(
         "height_mae_mm": m["mae_mm_near"],
         "height_mae_mm_full": m["mae_mm"],
         "height_err_mm_p90_near": _near_p90(pred, ws.height_mm[idx]),
+        "height_mae_mm_by_band": _by_band(pred, ws.height_mm[idx]),
     }
     spath = checkpoint.path_for(models_dir, "spectral")
     if ws.spectra is not None and ws.wavelength_nm is not None and spath.exists():
@@ -106,6 +107,21 @@ def evaluate_wrist(
         out.update({"height_mae_mm_spectral": ms["mae_mm_near"], "height_mae_mm_spectral_full": ms["mae_mm"]})
     else:
         log.warning("spectral baseline not evaluated (no spectra in the data set or no %s)", spath)
+    return out
+
+
+HEIGHT_BANDS_MM = ((-10.0, -5.0), (-5.0, 0.0), (0.0, 5.0), (5.0, 20.0), (20.0, 40.0))
+"""Bands of true contact height (mm) for :func:`_by_band`: pressed in, near contact, above."""
+
+
+def _by_band(pred: np.ndarray, truth: np.ndarray) -> dict[str, float | None]:
+    """Height MAE (mm) per band of true height (``[lo, hi)``), None for an empty band: shows
+    where the wrist images carry the height (pressed in as well as above the surface)."""
+    err = np.abs(np.asarray(pred, float) - np.asarray(truth, float))
+    out: dict[str, float | None] = {}
+    for lo, hi in HEIGHT_BANDS_MM:
+        sel = (truth >= lo) & (truth < hi)
+        out[f"{lo:g}..{hi:g}"] = float(err[sel].mean()) if sel.any() else None
     return out
 
 
