@@ -17,6 +17,8 @@ only: noticing that the robot clock itself stopped (robot_io gone), which only s
 
 from __future__ import annotations
 
+import bisect
+import collections
 import logging
 import math
 import time
@@ -37,6 +39,7 @@ from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, 
 log = logging.getLogger(__name__)
 
 ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
+Z_HISTORY_LEN = 600  # robot states kept for carrying the height forward (3 s at 200 Hz)
 ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
 
 
@@ -99,7 +102,9 @@ class ServoController:
         self.notice = ""  # the last refused target's reason (shown while there is no other reason)
         self.features: Features | None = None  # latest valid
         self.height: Height | None = None  # latest valid
+        self._height_measured: Height | None = None  # latest valid one that is not a prediction
         self.robot: RobotState | None = None
+        self._z_history: collections.deque[tuple[int, float]] = collections.deque(maxlen=Z_HISTORY_LEN)
         self.robot_wall_s: float | None = None
         self.robot_alive = not cfg.safety.require_robot_liveliness
         self._new_features = False
@@ -127,7 +132,8 @@ class ServoController:
         if self.robot is not None and rs.stamp_ns < self.robot.stamp_ns - jump:
             log.warning("robot clock restarted (%d ns -> %d ns)", self.robot.stamp_ns, rs.stamp_ns)
             self.clock.reset()
-            self.features = self.height = None
+            self.features = self.height = self._height_measured = None
+            self._z_history.clear()
             self.abort("robot clock restarted (robot_io reset)", retract=False)
         gap = s_to_ns(self.cfg.safety.robot_lost_s)
         if self.robot is not None and self.stage in ACTIVE and rs.stamp_ns > self.robot.stamp_ns + gap:
@@ -137,6 +143,8 @@ class ServoController:
                        f"(servo or its link stalled)", retract=False)
         self.clock.observe(rs.stamp_ns)
         self.robot = rs
+        if len(rs.tip_pos_m) >= 3 and math.isfinite(rs.tip_pos_m[2]):
+            self._z_history.append((rs.stamp_ns, float(rs.tip_pos_m[2])))
         self.robot_wall_s = self.wall_clock()
         if self.stage in ACTIVE:
             if rs.estop or rs.mode == RobotMode.ESTOP:
@@ -165,6 +173,8 @@ class ServoController:
         newer = self.height is None or h.stamp_ns >= self.height.stamp_ns
         if self._plausible(h.stamp_ns) and h.valid and math.isfinite(h.height_mm) and newer:
             self.height = h
+            if not h.predicted:
+                self._height_measured = h
 
     def _plausible(self, stamp_ns: int) -> bool:
         if self.robot is not None and stamp_ns > self.robot.stamp_ns + s_to_ns(self.cfg.safety.clock_jump_s):
@@ -332,11 +342,12 @@ class ServoController:
         target, ff = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, np.zeros(3))
         e = feature_error(s, target)
         self._error = e
-        d = self.height.height_mm - tune.h_star_mm
+        h_mm = self.height_now_mm()
+        d = h_mm - tune.h_star_mm
         self._d_mm = d
         j_vs = j_inv
         if self.cfg.mixer.height_compensation:
-            a_hc = self.hc.action(self.height.height_mm, tune.h_star_mm, dt)
+            a_hc = self.hc.action(h_mm, tune.h_star_mm, dt)
             beta = blend_weight(d, tune, self.cfg.mixer.beta_min)
             if self.cfg.mixer.surface_xy:  # z is height compensation's: fit e horizontally in contact
                 j_vs = surface_inverse(j_inv, (1.0 - beta) / max(1.0 - tune.alpha, 1e-6))
@@ -352,6 +363,23 @@ class ServoController:
         if before == Stage.APPROACH and self.stage == Stage.SCAN:
             return self._control()  # the scan's first command now, not one feature frame later
         return v
+
+    def height_now_mm(self) -> float:
+        """The contact height now (mm): perception's latest measurement carried forward by the
+        tip's vertical motion since its stamp (the latest *measured* height: perception's
+        predictions between network outputs hold an old value under a new stamp), from the
+        robot's own kinematics (RobotState tip
+        z, not simulation truth). The tissue does not move, so the height changes exactly as the
+        tip's z; perception's height lags by its latency and, under CPU load, by the network's
+        rate (seen: 0.2-0.3 s while descending at 25 mm/s, i.e. 5-7 mm) — without this the
+        descent limit and height compensation act on where the probe was. Falls back to the
+        measurement when the robot history does not cover its stamp."""
+        assert self.height is not None
+        for h in (self._height_measured, self.height):  # perception's held predictions carry old values
+            z_then = _z_at(self._z_history, h.stamp_ns) if h is not None else None
+            if h is not None and z_then is not None:
+                return float(h.height_mm + (self._z_history[-1][1] - z_then) * 1000.0)
+        return float(self.height.height_mm)
 
     def _filter_error(self, e: np.ndarray, dt: float) -> None:
         """Low-pass the feature error over ``stages.settle_filter_s`` of robot time."""
@@ -501,6 +529,19 @@ class ServoController:
             error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
             beta=float(self._beta), progress=self.progress(), rejected=self.rejected,
         )
+
+
+def _z_at(history: collections.deque[tuple[int, float]], stamp_ns: int) -> float | None:
+    """Tip z (m) at ``stamp_ns``, linearly interpolated in ``(stamp_ns, z)`` history; None when
+    the history does not cover it."""
+    if not history or stamp_ns < history[0][0] or stamp_ns > history[-1][0]:
+        return None
+    i = bisect.bisect_left(history, stamp_ns, key=lambda item: item[0])
+    t1, z1 = history[i]
+    if t1 == stamp_ns or i == 0:
+        return z1
+    t0, z0 = history[i - 1]
+    return z0 + (z1 - z0) * (stamp_ns - t0) / (t1 - t0)
 
 
 def _finite(values: list[float]) -> bool:

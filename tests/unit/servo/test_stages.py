@@ -437,3 +437,39 @@ def test_robot_clock_restart_aborts_and_old_features_are_ignored(fd: Feeder) -> 
     fd.features_on = True
     fd.run(0.2)
     assert fd.submit(line_id="after-reset") is None
+
+
+def test_the_height_is_carried_forward_by_the_robots_own_vertical_motion(fd: Feeder) -> None:
+    """Perception's height lags (latency, slow networks under load): servo adds the tip's z
+    change since the height's stamp, from RobotState, so it acts on where the probe is now."""
+    fd.submit()
+    fd.h, fd.z = 12.0, 0.112
+    fd.run(0.2)
+    assert fd.ctl.height_now_mm() == pytest.approx(12.0)
+    fd.height_on = False  # the last height stays the one stamped here, at z = 112 mm
+    for _ in range(6):  # 0.2 s descending at 30 mm/s: 6 mm down
+        fd.z -= 0.001
+        fd.step()
+    assert fd.ctl.height_now_mm() == pytest.approx(6.0, abs=1e-6)
+    assert fd.ctl._d_mm == pytest.approx(6.0, abs=0.5)  # the control step used it (last step: 7 mm)
+
+
+def test_height_without_robot_history_is_the_measurement() -> None:
+    cfg = ServoConfig()
+    ctl = ServoController(cfg, AnalyticJacobian(CAM, 0.57))
+    ctl.observe_height(Height(5_000_000_000, 0, 3.5, 0.05, True))
+    assert ctl.height_now_mm() == 3.5
+
+
+def test_perceptions_held_predictions_do_not_hide_the_motion(fd: Feeder) -> None:
+    """Between network outputs perception publishes predictions (held after 0.15 s) with new
+    stamps and old values: servo carries the last *measured* height forward instead."""
+    fd.submit()
+    fd.h, fd.z = 12.0, 0.112
+    fd.run(0.2)
+    fd.height_on = False
+    for _ in range(6):
+        fd.z -= 0.001
+        fd.step()
+        fd.ctl.observe_height(Height(fd.t_ns, 0, 12.0, 0.5, True, predicted=True))
+    assert fd.ctl.height_now_mm() == pytest.approx(6.0, abs=1e-6)
