@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -72,7 +73,8 @@ class EvalConfig:
     real_time_factor: float = 0.0
     run_dir: str = "runs/eval"
     ports: dict[str, int] = field(default_factory=dict)
-    """Zenoh listen port per service (empty: deploy/launch.yaml's)."""
+    """Zenoh listen port per service (empty: free ports, new for each configuration: the last
+    configuration's ports may still be held while its processes exit)."""
     trial: TrialConfig = field(default_factory=TrialConfig)
 
     def trials_for(self, sample: str) -> int:
@@ -97,7 +99,7 @@ class System:
         lcfg = launch.load_launch_config()
         lcfg.run_dir = str(Path(cfg.run_dir) / name)
         lcfg.services = ["robot_io", perception, "servo", "spectro", "recorder"]
-        lcfg.ports = {**lcfg.ports, **cfg.ports}
+        lcfg.ports = dict(cfg.ports) if cfg.ports else launch.free_ports()  # never the last system's
         robot_args = f"--set real_time_factor={cfg.real_time_factor}"
         if cfg.perception != "real":
             robot_args += " --set scene.enabled=false --set wrist.enabled=false"
@@ -161,8 +163,11 @@ def _sample_block(records: list[TrialRecord], spectra: dict[str, Any]) -> dict[s
     return block
 
 
-def run_campaign(cfg: EvalConfig) -> dict[str, Any]:
-    """Run the whole campaign; returns the result mapping (see the module docstring)."""
+def run_campaign(cfg: EvalConfig, progress: Callable[[dict[str, Any]], object] | None = None) -> dict[str, Any]:
+    """Run the whole campaign; returns the result mapping (see the module docstring).
+    ``progress`` is called with the result so far after each sample and configuration (the CLI
+    writes it out: a campaign cut short keeps what it measured)."""
+    report = progress or (lambda _result: None)
     servo = _servo_tuning()
     result: dict[str, Any] = {"config": {"samples": cfg.samples, "seed": cfg.seed, "perception": cfg.perception,
                                          "trials": {s: cfg.trials_for(s) for s in cfg.samples}},
@@ -178,6 +183,7 @@ def run_campaign(cfg: EvalConfig) -> dict[str, Any]:
             manual = [s for s in sys_.take_spectra() if s.sample_id == sample]
             result["samples"][sample] = _sample_block(records, spectra_figures(manual, auto))
             log.info("%s: success %.0f%%", sample, 100 * result["samples"][sample]["success_rate"])
+            report(result)
     if cfg.ablation_trials:
         with System(cfg, "ablation", "--set mixer.height_compensation=false") as sys_:
             records = []
@@ -186,6 +192,7 @@ def run_campaign(cfg: EvalConfig) -> dict[str, Any]:
                 tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n, "seed": cfg.seed})
                 records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
             result["ablation"] = summary(records)
+            report(result)
     for method in cfg.jacobian_methods if cfg.jacobian_trials else []:
         model = JACOBIAN_MODELS.get(method, "")
         with System(cfg, f"jacobian-{method}",
@@ -196,6 +203,7 @@ def run_campaign(cfg: EvalConfig) -> dict[str, Any]:
                 tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n, "seed": cfg.seed})
                 records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
             result["jacobian"][method] = summary(records)
+            report(result)
     gmm_rows = [r for s in result["samples"].values() for r in s["rows"]]
     result["jacobian"]["gmm-lls"] = {"success_rate": float(np.mean([r["success"] for r in gmm_rows]))
                                      if gmm_rows else float("nan"), "trials": len(gmm_rows)}

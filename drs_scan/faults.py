@@ -789,7 +789,7 @@ class FaultSystem:
 
         self.cfg = cfg
         self.keys = Keys()
-        ports = {s: _free_port() for s in launch.SERVICES}
+        ports = launch.free_ports()
         cameras = [] if cfg.cameras else ["scene.enabled=false", "wrist.enabled=false"]
         extra = {"robot_io": _set_args(["backend=sim", *cameras, f"real_time_factor={cfg.real_time_factor}",
                                         f"truth_hz={cfg.truth_hz}", *cfg.robot_set]),
@@ -976,14 +976,6 @@ class FaultSystem:
                          QoS.CONTROL)
         self.trace.wait(lambda s: not s.estop, 30.0, "e-stop released")
         self.client.robot("clear")
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # ----------------------------------------------------------------------------- outcome measurements

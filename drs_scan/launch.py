@@ -142,6 +142,25 @@ class Supervisor:
                 time.sleep(0.2)
 
 
+def free_ports() -> dict[str, int]:
+    """A loopback TCP port per service, each free right now (a launch that must not collide
+    with another system, or with the last one's ports still being released)."""
+    import socket
+
+    ports: dict[str, int] = {}
+    socks = []
+    try:
+        for svc in SERVICES:  # hold each socket until all are chosen: no port twice
+            s = socket.socket()
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+            ports[svc] = int(s.getsockname()[1])
+    finally:
+        for s in socks:
+            s.close()
+    return ports
+
+
 def client_bus_config(cfg: LaunchConfig, connect: list[str] | None = None) -> BusConfig:
     """Bus configuration of a CLI client joining the launched system."""
     return BusConfig(connect=connect or cfg.endpoints())

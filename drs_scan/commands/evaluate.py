@@ -41,6 +41,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit(f"drs eval: --line wants U1,V1,U2,V2 (four numbers), got {args.line!r}")
         data["trial"] = {"line_px": line}
     cfg = from_dict(EvalConfig, apply_overrides(data, args.set))
-    result = run_campaign(cfg)
+    result = run_campaign(cfg, progress=lambda partial: write_outputs(partial, args.json, args.report))
     print(write_outputs(result, args.json, args.report))
     return 0
