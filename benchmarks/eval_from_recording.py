@@ -44,13 +44,14 @@ def main() -> int:
         rows.setdefault(rec.sample_id, []).append({"line_id": rec.line_id, "success": res.success,
                                                    "reason": res.reason, "servo_reason": rec.reason})
     spectra = [_spectrum({k: v for k, v in b.items() if k != LOG_NS}) for b in session.topic(keys.spectrum)]
-    result = {"samples": {}, "source": str(args.recording)}
+    samples: dict[str, dict] = {}
+    result = {"samples": samples, "source": str(args.recording)}
     for sample, results in by_sample.items():
         mine = [s for s in spectra if s.sample_id == sample]
         block = summarise(results)
         block["rows"] = rows[sample]
         block["spectra"] = spectra_figures(mine, mine)  # split by stage tag: manual vs scan
-        result["samples"][sample] = block
+        samples[sample] = block
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2, default=_json_default) + "\n")
     print(tables(result))
