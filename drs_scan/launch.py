@@ -186,11 +186,15 @@ def up(cfg: LaunchConfig, services: list[str] | None = None, *, wait: bool = Tru
         raise LaunchError(f"unknown service(s) {unknown}; known: {list(SERVICES)}")
     sup = Supervisor(cfg)
     sup.start_daemon()
-    sup.start(chosen)
-    log.info("started %s (logs in %s)", ", ".join(chosen), sup.run_dir / "logs")
-    if wait:
-        with ZenohBus(client_bus_config(cfg)) as bus:
-            wait_alive(bus, Keys(), chosen, cfg.ready_timeout_s)
+    try:
+        sup.start(chosen)
+        log.info("started %s (logs in %s)", ", ".join(chosen), sup.run_dir / "logs")
+        if wait:
+            with ZenohBus(client_bus_config(cfg)) as bus:
+                wait_alive(bus, Keys(), chosen, cfg.ready_timeout_s)
+    except BaseException:
+        sup.shutdown()  # a failed start leaves no supervisord and services behind
+        raise
     return sup
 
 
