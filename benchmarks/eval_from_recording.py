@@ -17,7 +17,7 @@ from pathlib import Path
 
 from common.keys import Keys
 from common.schemas import Spectrum
-from drs_scan.evaluation import _json_default, spectra_figures, tables
+from drs_scan.evaluation import json_default, spectra_figures, tables
 from drs_scan.metrics import score_trial, summarise
 from drs_scan.session import LOG_NS, lines_of, load_session
 
@@ -53,7 +53,7 @@ def main() -> int:
         block["spectra"] = spectra_figures(mine, mine)  # split by stage tag: manual vs scan
         samples[sample] = block
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2, default=_json_default) + "\n")
+        Path(args.json).write_text(json.dumps(result, indent=2, default=json_default) + "\n")
     print(tables(result))
     return 0
 

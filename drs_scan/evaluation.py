@@ -258,14 +258,14 @@ def write_outputs(result: dict[str, Any], json_path: str | None, report_dir: str
     text = tables(result)
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        Path(json_path).write_text(json.dumps(result, indent=2, default=_json_default) + "\n")
+        Path(json_path).write_text(json.dumps(result, indent=2, default=json_default) + "\n")
     if report_dir:
         Path(report_dir).mkdir(parents=True, exist_ok=True)
         (Path(report_dir) / "eval.md").write_text("# drs eval\n\n" + text)
     return text
 
 
-def _json_default(v: Any) -> Any:
+def json_default(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, np.generic):

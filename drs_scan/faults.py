@@ -564,11 +564,10 @@ def ms(ns: int | None) -> float | None:
 
 def service_pid(sup: Any, name: str) -> int:
     """The pid of a program run by the supervisor (:class:`drs_scan.launch.Supervisor`)."""
-    out = sup.ctl("pid", name)
-    text = out.stdout.strip()
-    if not text.isdigit() or int(text) == 0:
-        raise FaultError(f"{name} is not running under the supervisor ({text or out.stderr.strip()!r})")
-    return int(text)
+    pid = sup.pid(name)
+    if pid is None:
+        raise FaultError(f"{name} is not running under the supervisor")
+    return pid
 
 
 def signal_service(sup: Any, name: str, sig: int) -> int:

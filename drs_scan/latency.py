@@ -313,9 +313,9 @@ class Listener:
         if not done.wait(timeout_s) or not line or line[0].strip() != "ready":
             raise RuntimeError(f"latency listener not ready within {timeout_s:.0f} s (exit {self.proc.poll()})")
         if nice:
-            from .commands.oracle import _renice
+            from .launch import renice
 
-            _renice(self.proc.pid, nice, all_threads=True)
+            renice(self.proc.pid, nice, all_threads=True)
 
     def finish(self, timeout_s: float = 30.0) -> Arrivals:
         """Stop the listener and read what it received."""

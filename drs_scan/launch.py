@@ -97,6 +97,11 @@ class Supervisor:
         return subprocess.run([self._bin("supervisorctl"), "-c", str(self.conf), *args], env=self.env,
                               capture_output=True, text=True, check=check, timeout=60)
 
+    def pid(self, program: str) -> int | None:
+        """The pid of a supervised program (None if it is not running)."""
+        out = self.ctl("pid", program).stdout.strip()
+        return int(out) if out.isdigit() and int(out) > 0 else None
+
     def running(self) -> bool:
         """True if supervisord answers on this run directory's socket."""
         return (self.run_dir / "supervisor.sock").exists() and self.ctl("pid").returncode == 0
@@ -140,6 +145,23 @@ class Supervisor:
             deadline = time.monotonic() + 30
             while self.running() and time.monotonic() < deadline:
                 time.sleep(0.2)
+
+
+def renice(pid: int | None, increment: int, all_threads: bool) -> None:
+    """Change the niceness of a process we launched: its main thread, or all its threads."""
+    if pid is None or increment == 0:
+        return
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")] if all_threads else [pid]
+    except OSError as exc:
+        log.warning("could not list the threads of pid %d: %s", pid, exc)
+        return
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+        except OSError as exc:  # no privilege to raise priority, or the thread ended
+            log.warning("could not renice thread %d of pid %d by %+d: %s", tid, pid, increment, exc)
+            return
 
 
 def free_ports() -> dict[str, int]:

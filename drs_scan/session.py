@@ -21,6 +21,9 @@ from common.mcap_log import read_messages
 
 from .metrics import TrialSeries
 
+LOG_NS = "_log_time_ns"
+"""Key added to every loaded body: the recorder's log time (wall clock, ns)."""
+
 
 @dataclass
 class Session:
@@ -46,10 +49,6 @@ def load_session(path: str | Path, keys: Keys | None = None) -> Session:
         body[LOG_NS] = m.log_time_ns
         s.by_topic[m.topic].append(body)
     return s
-
-
-LOG_NS = "_log_time_ns"
-"""Key added to every loaded body: the recorder's log time (wall clock, ns)."""
 
 
 def epoch_start_log_ns(session: Session, keys: Keys, before_log_ns: int) -> int:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import socket
 import sys
 import time
 from pathlib import Path
@@ -32,12 +31,6 @@ from ._bench_registry import add_bench, emit_json
 
 log = logging.getLogger(__name__)
 TARGET_P99_MS = 50.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _load() -> list[float]:
@@ -53,13 +46,13 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     from ..client import SystemClient
     from ..latency import Listener, pair, stream_rtf, summarise
     from ..trials import TrialConfig, run_trials
-    from .oracle import _pid_of, _renice, h_star_for
+    from .oracle import h_star_for
 
     started = time.monotonic()
     load_before = _load()
     lcfg = launch.load_launch_config()
     lcfg.run_dir = args.run_dir
-    lcfg.ports = {s: _free_port() for s in launch.SERVICES}
+    lcfg.ports = launch.free_ports()
     if args.services:
         lcfg.services = args.services
     sets = {"robot_io": args.robot_set + ([f"real_time_factor={args.rtf}"] if args.rtf is not None else []),
@@ -73,7 +66,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     listener = None
     try:
         if args.robot_nice:  # robot_io's control loop only (its bus threads keep their priority)
-            _renice(_pid_of(sup, "robot_io"), args.robot_nice, all_threads=False)
+            launch.renice(sup.pid("robot_io"), args.robot_nice, all_threads=False)
         with ZenohBus(launch.client_bus_config(lcfg)) as bus:
             client = SystemClient(bus, Keys())
             client.robot("reset", seed=args.twin_seed)

@@ -98,10 +98,10 @@ def twin_system(spec: TwinSystem) -> Iterator[Any]:
         oracle = subprocess.Popen(cmd, env=env, stdout=oracle_log, stderr=subprocess.STDOUT)
         try:
             sup = launch.up(lcfg)
-            _renice(_pid_of(sup, "robot_io"), spec.robot_nice, all_threads=False)
+            launch.renice(sup.pid("robot_io"), spec.robot_nice, all_threads=False)
             if spec.servo:
-                _renice(_pid_of(sup, "servo"), spec.control_nice, all_threads=True)
-            _renice(oracle.pid, spec.control_nice, all_threads=True)
+                launch.renice(sup.pid("servo"), spec.control_nice, all_threads=True)
+            launch.renice(oracle.pid, spec.control_nice, all_threads=True)
             with ZenohBus(launch.client_bus_config(lcfg)) as bus:
                 launch.wait_alive(bus, Keys(), ["oracle"], spec.ready_timeout_s)
             log.info("twin system up in %s (oracle pid %d)", spec.run_dir, oracle.pid)
@@ -118,29 +118,6 @@ def twin_system(spec: TwinSystem) -> Iterator[Any]:
                 sup.shutdown()
             else:
                 launch.Supervisor(lcfg).shutdown()
-
-
-def _pid_of(sup: Any, program: str) -> int | None:
-    """The pid of a supervised program (None if supervisorctl does not give one)."""
-    out = sup.ctl("pid", program).stdout.strip()
-    return int(out) if out.isdigit() else None
-
-
-def _renice(pid: int | None, increment: int, all_threads: bool) -> None:
-    """Change the niceness of a process we launched: its main thread, or all its threads."""
-    if pid is None or increment == 0:
-        return
-    try:
-        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")] if all_threads else [pid]
-    except OSError as exc:
-        log.warning("could not list the threads of pid %d: %s", pid, exc)
-        return
-    for tid in tids:
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
-        except OSError as exc:  # no privilege to raise priority, or the thread ended
-            log.warning("could not renice thread %d of pid %d by %+d: %s", tid, pid, increment, exc)
-            return
 
 
 def _system_from_args(args: argparse.Namespace, servo: bool) -> TwinSystem:

@@ -11,14 +11,13 @@ import pytest
 
 from drs_scan import launch
 from drs_scan.evaluation import SAMPLES, EvalConfig, run_campaign, write_outputs
-from tests.conftest import free_port
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 
 
 def test_one_scan_per_sample_with_real_perception(tmp_path) -> None:
     cfg = EvalConfig(trials=1, manual_passes=1, ablation_trials=0, jacobian_trials=0, run_dir=str(tmp_path / "run"),
-                     ports={s: free_port() for s in launch.SERVICES})
+                     ports=launch.free_ports())
     result = run_campaign(cfg)
     text = write_outputs(result, str(tmp_path / "eval.json"), str(tmp_path / "report"))
     saved = json.loads((tmp_path / "eval.json").read_text())
