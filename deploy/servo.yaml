@@ -85,6 +85,7 @@ stages:
   scan_ff_min_scale: 0.3
   scan_ff_max_scale: 3.0
   end_tol_px: 1.5
+  end_dwell_s: 0.1
   end_timeout_s: 3.0
   scan_stall_s: 5.0
   max_press_mm: 5.0

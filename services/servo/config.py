@@ -163,7 +163,8 @@ class StageConfig:
     scan_speed_warmup_s: float = 0.5  # feed-forward only for this long after the scan starts
     scan_ff_min_scale: float = 0.3
     scan_ff_max_scale: float = 3.0
-    end_tol_px: float = 1.5  # the scan is complete when the tip is this close to the line's end
+    end_tol_px: float = 1.5  # the scan is complete when the features' mean is this close to the line's end ...
+    end_dwell_s: float = 0.1  # ... (along the line) for this long
     end_timeout_s: float = 3.0  # ... or this long after its progress reached the end
     scan_stall_s: float = 5.0  # abort when the tip's progress along the line stops for this long
     max_press_mm: float = 5.0  # abort when h < h* - this

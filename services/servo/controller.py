@@ -79,6 +79,7 @@ class ScanState:
     advanced_ns: int | None = None  # last robot time the progress grew by 1 px
     advanced_px: float = 0.0  # the progress then
     off_line_since_ns: int | None = None  # tracking error above scan_abort_err_px since
+    at_end_since_ns: int | None = None  # the features within end_tol_px of the line's end since
 
 
 class ServoController:
@@ -487,15 +488,35 @@ class ServoController:
         if sc.end_since_ns is None and age_s(now, sc.advanced_ns) > c.scan_stall_s:
             self.abort(f"scan stalled for {age_s(now, sc.advanced_ns):.1f} s (tip not following)")
             return
-        end_err = float(np.linalg.norm(np.asarray(self.features.tip_px) - self.line.end)) if self.features else 1e9
-        if end_err <= c.end_tol_px:
+        if self._at_line_end(now):
             self._finish("scan complete")
             return
         if sc.sigma_px >= self.line.length_px:
+            end_err = float(np.linalg.norm(self._mean_feature() - self.line.end))
             if sc.end_since_ns is None:
                 sc.end_since_ns = now
             if age_s(now, sc.end_since_ns) > c.end_timeout_s:
                 self._finish(f"scan complete (end error {end_err:.1f} px)")
+
+    def _mean_feature(self) -> np.ndarray:
+        """Mean of the tip and the light centre (px): what the scan's progress follows."""
+        assert self.features is not None
+        return (np.asarray(self.features.tip_px, float) + np.asarray(self.features.light_px, float)) / 2
+
+    def _at_line_end(self, now: int) -> bool:
+        """True when the mean of tip and light has been within ``end_tol_px`` of the line's end,
+        measured along the line (the current projection, not the progress's maximum), for
+        ``end_dwell_s``: one glitched frame of one feature (it moves the mean by half its jump)
+        cannot end the scan early."""
+        assert self.line is not None
+        c, sc = self.cfg.stages, self._scan
+        proj = float((self._mean_feature() - self.line.start) @ self.line.direction)
+        if proj < self.line.length_px - c.end_tol_px:
+            sc.at_end_since_ns = None
+            return False
+        if sc.at_end_since_ns is None:
+            sc.at_end_since_ns = now
+        return age_s(now, sc.at_end_since_ns) >= c.end_dwell_s
 
     def _retract(self) -> np.ndarray | None:
         c = self.cfg.stages

@@ -140,8 +140,8 @@ def test_scan_drives_the_tip_along_the_line_and_finishes_with_retract_then_done(
         fd.step()
         if fd.stage != Stage.SCAN:
             break
-        assert fd.ctl.target_px()[0] == pytest.approx(fd.s[0])
-        assert 0 < fd.ctl.progress() < 1
+        assert fd.ctl.target_px()[0] == pytest.approx(min(fd.s[0], END[0]))  # held at the end
+        assert 0 < fd.ctl.progress() <= 1  # 1 during the end dwell
     assert fd.stage == Stage.RETRACT and fd.ctl.reason == "scan complete"
     assert fd.s[0] >= END[0] - fd.ctl.cfg.stages.end_tol_px  # finished within the end tolerance
     assert fd.cmds[-1][2] > 0 and np.allclose(fd.cmds[-1][:2], 0)  # straight up
@@ -152,6 +152,26 @@ def test_scan_drives_the_tip_along_the_line_and_finishes_with_retract_then_done(
             break
     assert fd.stage == Stage.DONE
     assert fd.cmds[-1] is None
+
+
+def test_one_glitched_tip_frame_at_the_line_end_does_not_end_the_scan(fd: Feeder) -> None:
+    fd.submit()
+    fd.run(0.5)
+    assert fd.stage == Stage.SCAN
+    for _ in range(10):  # a few px along the line
+        fd.s = [fd.s[0] + 2.0, fd.s[1]] * 2
+        fd.step()
+    on_line = list(fd.s)
+    fd.s = END + on_line[2:]  # the tip detector jumps to the line's end for one frame (light stays)
+    fd.step()
+    fd.s = on_line
+    fd.run(0.3)
+    assert fd.stage == Stage.SCAN, fd.ctl.reason
+    fd.s = END + END  # both features really at the end: complete after end_dwell_s
+    fd.step()
+    assert fd.stage == Stage.SCAN
+    fd.run(fd.ctl.cfg.stages.end_dwell_s + 0.05)
+    assert fd.stage == Stage.RETRACT and fd.ctl.reason == "scan complete"
 
 
 def test_retract_ends_by_timeout_when_the_robot_cannot_rise(fd: Feeder) -> None:
