@@ -66,6 +66,7 @@ mixer:
   descent_gain_per_s: 1.5
   height_compensation: true
   surface_xy: true
+  consistent_px: 1.5
 stages:
   approach_tol_px: 1.0
   height_band_mm: 0.5

@@ -135,6 +135,13 @@ class MixerConfig:
     descent_gain_per_s: float = 1.5
     height_compensation: bool = True
     surface_xy: bool = True
+    consistent_px: float = 1.5
+    """In contact (same weight as ``surface_xy``) the tip is weighed against the light centre
+    by ``services.servo.ibvs.tip_weight``: ``w = (consistent_px / d)²`` once the two are
+    ``d > consistent_px`` apart; the approach's settle check weighs the tip's error by ``w``
+    too. At rest the fit leaves ``e_light = w d / (1 + w)`` and ``w e_tip`` the same, at most
+    ``consistent_px / 2`` (at ``d = consistent_px``): keep it below ``stages.approach_tol_px``
+    or a disagreement of that size can never settle. 0 = off."""
 
 
 @dataclass

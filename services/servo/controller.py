@@ -32,7 +32,7 @@ from common.errors import DrsError
 from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
 
 from .config import SEED_TUNING, SampleTuning, ServoConfig
-from .ibvs import Ibvs, feature_error, feedforward, surface_inverse
+from .ibvs import Ibvs, feature_error, feedforward, surface_inverse, tip_weight
 from .jacobian import InverseJacobian
 from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
 
@@ -121,6 +121,7 @@ class ServoController:
         self._fresh_ns = 0  # stamp of the newest view of the world that arrived fresh (< hold_after_s old)
         self._d_mm = 0.0
         self._beta = 1.0
+        self._tip_w = 1.0  # weight of the tip against the light in contact (ibvs.tip_weight)
 
     # ------------------------------------------------------------------ inputs
 
@@ -347,11 +348,14 @@ class ServoController:
         d = h_mm - tune.h_star_mm
         self._d_mm = d
         j_vs = j_inv
+        self._tip_w = 1.0
         if self.cfg.mixer.height_compensation:
             a_hc = self.hc.action(h_mm, tune.h_star_mm, dt)
             beta = blend_weight(d, tune, self.cfg.mixer.beta_min)
             if self.cfg.mixer.surface_xy:  # z is height compensation's: fit e horizontally in contact
-                j_vs = surface_inverse(j_inv, (1.0 - beta) / max(1.0 - tune.alpha, 1e-6))
+                contact = float(np.clip((1.0 - beta) / max(1.0 - tune.alpha, 1e-6), 0.0, 1.0))
+                self._tip_w = 1.0 - contact * (1.0 - tip_weight(s, self.cfg.mixer.consistent_px))
+                j_vs = surface_inverse(j_inv, contact, self._tip_w)
         else:  # the seed's ablation: visual servo alone
             a_hc, beta = np.zeros(3), 1.0
         self._beta = beta
@@ -463,7 +467,8 @@ class ServoController:
             return
         if self.stage == Stage.APPROACH:
             f = self._settle_err if self._settle_err is not None else e
-            settled = (max(float(np.linalg.norm(f[:2])), float(np.linalg.norm(f[2:]))) <= c.approach_tol_px
+            tip_err = self._tip_w * float(np.linalg.norm(f[:2]))  # a tip perception contradicts counts less
+            settled = (max(tip_err, float(np.linalg.norm(f[2:]))) <= c.approach_tol_px
                        and abs(d_mm) <= c.height_band_mm)
             if not settled:
                 self._settled_since_ns = None

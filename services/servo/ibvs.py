@@ -52,7 +52,7 @@ class Ibvs:
         return limit_norm(-self.pid.update(cart_err_m, dt_s, kp=lam), self.cfg.max_speed_m_s)
 
 
-def surface_inverse(j_inv: np.ndarray, weight: float) -> np.ndarray:
+def surface_inverse(j_inv: np.ndarray, weight: float, tip_weight: float = 1.0) -> np.ndarray:
     """``J⁺`` (3×4) with its horizontal rows blended towards the fit by horizontal motion alone.
 
     The full least squares ``J⁺ e`` explains the difference between the tip's and the light's
@@ -61,12 +61,17 @@ def surface_inverse(j_inv: np.ndarray, weight: float) -> np.ndarray:
     regressor's offset), and z belongs to height compensation, which holds it: the full fit
     then rests with the light exactly on the target and the whole bias on the tip. Fitting ``e``
     with horizontal motion only (``pinv(J[:, :2])``, ``J = pinv(J⁺)``) splits it between the two
-    features instead. ``weight`` 0 keeps ``J⁺``; 1 replaces its x and y rows; z is kept."""
+    features instead. ``weight`` 0 keeps ``J⁺``; 1 replaces its x and y rows; z is kept.
+
+    ``tip_weight`` (0..1] weighs the tip's two rows against the light's in that fit (weighted
+    least squares ``pinv(W^½ J_xy) W^½``): 1 splits a bias evenly, a small weight leaves it on
+    the tip and puts the light on the target (see :func:`tip_weight`)."""
     j_inv = np.asarray(j_inv, float)
     w = float(np.clip(weight, 0.0, 1.0))
     if w <= 0.0:
         return j_inv
-    xy = np.linalg.pinv(np.linalg.pinv(j_inv)[:, :2])
+    sqrt_w = np.sqrt(np.array([tip_weight, tip_weight, 1.0, 1.0], float))
+    xy = np.linalg.pinv(sqrt_w[:, None] * np.linalg.pinv(j_inv)[:, :2]) * sqrt_w[None, :]
     out = j_inv.copy()
     out[:2] = (1.0 - w) * j_inv[:2] + w * xy
     return out
@@ -76,3 +81,21 @@ def feedforward(j_inv: np.ndarray, target_rate_px_s: np.ndarray) -> np.ndarray:
     """``J⁺ ṡ*`` for a target moving at ``target_rate_px_s`` (2,) px/s (both features follow it)."""
     r = np.asarray(target_rate_px_s, float)
     return np.asarray(j_inv, float) @ np.concatenate([r, r])
+
+
+def tip_weight(s: np.ndarray, consistent_px: float) -> float:
+    """Weight (0..1] of the tip against the light centre in contact, from how far apart
+    perception sees them: 1 up to ``consistent_px``, then ``(consistent_px / distance)²``.
+
+    In contact the tip and the centre of its light spot are the same point on the tissue (a
+    pixel apart at most, from the probe hiding part of the spot), so a larger distance is a
+    measurement error, and on tissue perception was not trained on it is the tip detector's
+    (held-out lamb liver in contact: tip 1.6 px median / 3.6 px p90, some frames 7 px off; light
+    centre 0.37 / 0.96 px). Weighting the tip down as the Cauchy-like inverse square of the
+    disagreement lets the light settle on the target instead of both features settling half
+    the error away, and a single glitched tip frame hardly moves the probe. ``consistent_px``
+    <= 0 turns the weighting off (1)."""
+    if consistent_px <= 0:
+        return 1.0
+    d = float(np.linalg.norm(np.asarray(s[:2], float) - np.asarray(s[2:4], float)))
+    return 1.0 if d <= consistent_px else (consistent_px / d) ** 2

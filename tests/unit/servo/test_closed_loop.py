@@ -104,3 +104,33 @@ def test_without_height_compensation_the_contact_height_is_missed(bias_px: float
         assert h[-60:].mean() > 0.7  # stays above the contact plane
     else:
         assert h.min() < -2.0  # over-compresses (here until servo's press limit aborts)
+
+
+@pytest.mark.parametrize("consistent_px", [1.5, 0.0])
+def test_a_tip_detector_biased_in_contact_still_settles_with_the_light_on_the_start(consistent_px: float) -> None:
+    """On unseen tissue the tip detector was seen 7 px off in v in contact while the light centre
+    was right: with equal weights both features rest 3.5 px from the line start and the approach
+    never settles (four lamb-liver timeouts); weighting the tip down by its disagreement with the
+    light puts the true light point on the start and the approach ends."""
+    from .conftest import plant_estimator
+
+    p = FakePlant(PlantConfig(seed=7, start_pos_m=[0.6, 0.0, 0.13]))
+    cfg = ServoConfig()
+    cfg.mixer.consistent_px = consistent_px
+    cfg.stages.approach_timeout_s = 10.0
+    ctl = make_controller(p, cfg, plant_estimator(p))
+    truth = p.ideal_features
+    bias = np.array([0.0, -7.0, 0.0, 0.0])
+    p.ideal_features = lambda: truth() + (bias if p.height_mm() < 1.0 else 0.0)  # type: ignore[method-assign]
+    target = line_px(p, [0.6, 0.0, 0.1], [0.62, 0.0, 0.1])
+    tr = closed_loop.run(ctl, p, target, max_s=14.0)
+    reached_scan = Stage.SCAN in tr.stage
+    if consistent_px == 0.0:
+        assert not reached_scan and ctl.reason.startswith("approach timed out")
+        return
+    assert reached_scan, ctl.reason
+    i = tr.stage.index(Stage.SCAN)
+    x, y, _ = tr.pos_m[i]
+    light_true = p.camera.project(np.array([x, y, p.surface_z(x, y)]))
+    assert np.linalg.norm(light_true - np.array(target.start_px)) <= 1.2
+    assert tr.t_s[i] - tr.t_s[0] < 6.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from services.servo.config import HeightPidConfig, IbvsConfig, MixerConfig, SampleTuning
-from services.servo.ibvs import Ibvs, adaptive_gain, feature_error, feedforward, surface_inverse
+from services.servo.ibvs import Ibvs, adaptive_gain, feature_error, feedforward, surface_inverse, tip_weight
 from services.servo.jacobian.base import weighted_lls
 from services.servo.mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
 from services.servo.pid import Pid, PidGains, limit_norm
@@ -144,3 +144,18 @@ def test_surface_inverse_splits_a_tip_light_bias_instead_of_putting_it_on_the_ti
     assert np.allclose(surface_inverse(j_inv, 0.0), j_inv)
     half = surface_inverse(j_inv, 0.5) @ e
     assert half[1] == pytest.approx(0.5 * surf[1])
+
+
+def test_tip_weight_falls_with_the_tip_light_disagreement_and_moves_the_fit_to_the_light() -> None:
+    assert tip_weight(np.array([100.0, 100.0, 101.0, 100.0]), 1.5) == 1.0  # consistent
+    assert tip_weight(np.array([100.0, 93.0, 100.0, 100.0]), 1.5) == pytest.approx((1.5 / 7.0) ** 2)
+    assert tip_weight(np.array([100.0, 93.0, 100.0, 100.0]), 0.0) == 1.0  # off
+    j = np.array([[1000.0, 0.0, 0.0], [0.0, 800.0, 600.0], [1000.0, 0.0, 0.0], [0.0, 800.0, 0.0]])
+    j_inv = np.linalg.pinv(j)
+    e = np.array([0.0, -7.0, 0.0, 0.0])  # tip 7 px above the target, light on it
+    w = (1.5 / 7.0) ** 2
+    v = surface_inverse(j_inv, 1.0, w) @ e
+    # the fitted horizontal displacement is the weighted mean of the errors: correcting it leaves
+    # the light w d / (1 + w) off the target (equal weights: d / 2 each)
+    assert v[1] * 800.0 == pytest.approx(-7.0 * w / (1 + w))
+    assert np.allclose(surface_inverse(j_inv, 1.0, 1.0), surface_inverse(j_inv, 1.0))
