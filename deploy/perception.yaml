@@ -7,6 +7,7 @@
 device: cpu                 # cpu or cuda (cuda:0, ...)
 num_threads: 2              # torch CPU threads (the service is pinned to 2 cores)
 models_dir: models/perception
+jit: true  # trace + freeze the networks with TorchScript at start-up (~40 % less CPU time)
 publish_hz: 30.0            # predictions for skipped frames are not published closer than 0.9/publish_hz
 lost_timeout_s: 0.3         # a feature with no accepted detection for this long is published invalid
 tip_conf_threshold: 0.5     # tip detector objectness needed for a detection

@@ -113,6 +113,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             "--init", default="", metavar="CHECKPOINT", help="go on training from this checkpoint (its spec is kept)"
         )
         p.add_argument("--aug", type=float, default=None, help="appearance augmentation strength (1 = default)")
+        p.add_argument("--hue-deg", type=float, default=None,
+                       help="scene tasks: colour augmentation, hue rotation up to ± this (degrees)")
+        p.add_argument("--dice-weight", type=float, default=None,
+                       help="light: weight of a soft Dice loss added to BCE (default: the task's)")
         p.add_argument("--jitter-px", type=float, default=None, help="crop jitter of tip_fine / light training (px)")
         p.add_argument(
             "--spec",
@@ -141,6 +145,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--data", default=DEFAULT_DATA, help="frames to run on (synthetic if absent)")
     b.add_argument("--frames", type=int, default=200)
     b.add_argument("--threaded-s", type=float, default=5.0, help="seconds of the threaded 30 Hz run")
+    b.add_argument("--no-jit", action="store_true", help="run the networks eagerly (no TorchScript tracing)")
     b.add_argument("--threads", type=int, default=2)
 
 
@@ -192,6 +197,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             init_from=args.init,
         )
         cfg.photometric = args.aug if args.aug is not None else d.get("photometric", 1.0)
+        cfg.hue_deg = args.hue_deg if args.hue_deg is not None else d.get("hue_deg", 0.0)
+        cfg.dice_weight = args.dice_weight if args.dice_weight is not None else d.get("dice_weight", 0.0)
         if args.jitter_px is not None:
             cfg.tip_jitter_px = cfg.light_jitter_px = args.jitter_px
         report = train(task, cfg)
@@ -277,7 +284,7 @@ def _bench_device(
     from services.perception.pipeline import Pipeline
     from services.perception.service import bootstrap
 
-    cfg = PerceptionConfig(device=device, models_dir=args.models, num_threads=args.threads)
+    cfg = PerceptionConfig(device=device, models_dir=args.models, num_threads=args.threads, jit=not args.no_jit)
     keys = Keys()
     pipe = Pipeline.from_config(cfg)
     svc = bootstrap(cfg, bus=FakeBus(), models=pipe)

@@ -117,6 +117,8 @@ class PerceptionConfig:
     device: str = "cpu"
     num_threads: int = 2
     models_dir: str = "models/perception"
+    jit: bool = True
+    """Trace and freeze the networks with TorchScript at start-up (``pipeline.trace_for_inference``)."""
     publish_hz: float = 30.0
     lost_timeout_s: float = 0.3
     tip_conf_threshold: float = 0.5

@@ -13,6 +13,7 @@ service a fake :class:`Estimator` instead.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -144,13 +145,56 @@ def fuse_for_inference(net: nn.Module) -> nn.Module:
         return net
 
 
-def load_networks(models_dir: str | Path, device: str = "cpu", *, fuse: bool = True) -> Networks:
+def input_shape(kind: str, spec: Any) -> tuple[int, ...]:
+    """The (1, C, H, W) input the pipeline gives network ``kind`` (fixed by its spec)."""
+    if kind == "tip":
+        return (1, 3, *spec.input_hw)
+    if kind == "tip_fine":
+        return (1, 3, spec.fine_crop_px, spec.fine_crop_px)
+    if kind == "light":
+        return (1, 3, *spec.crop_hw)
+    if kind == "height":
+        return (1, 1, *spec.input_hw)
+    raise ConfigError(f"no input shape for network kind {kind!r}")
+
+
+def trace_for_inference(net: nn.Module, shape: tuple[int, ...], device: str | torch.device = "cpu",
+                        warmup: int = 3) -> nn.Module:
+    """The network traced with TorchScript on an input of ``shape`` and frozen (weights inlined
+    as constants, conv/add/ReLU fused by the freezing passes), warmed up so the profiling
+    executor has optimised it before the first frame. Same outputs to float rounding and ~40 %
+    less CPU time for the slim nets on one thread (tip 6.9 → 4.1 ms, tip_fine 4.3 → 1.8, light
+    6.4 → 4.7, height 4.4 → 2.5; dispatch of many small ops is most of their cost). Only for a
+    fixed input shape, which every network of the pipeline has. A network that cannot be traced
+    is returned unchanged."""
+    x = torch.zeros(shape, device=device)
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            # TorchScript is deprecated in favour of torch.compile, whose Inductor build takes
+            # minutes on 2 cores at every service start; torch is pinned (2.13), so it stays
+            warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
+            traced = torch.jit.freeze(torch.jit.trace(net.eval(), x))
+        with torch.inference_mode():
+            for _ in range(warmup):
+                traced(x)
+    except Exception as exc:  # TorchScript's limits are not an error of the network: run it eagerly
+        log.warning("%s not traced for inference (%s: %s)", type(net).__name__, type(exc).__name__, exc)
+        return net
+    return traced
+
+
+def load_networks(models_dir: str | Path, device: str = "cpu", *, fuse: bool = True, jit: bool = True) -> Networks:
     """Load ``tip``, ``light``, ``height`` (and ``tip_fine`` if its spec asks) from ``models_dir``;
-    ``fuse`` folds batch norms into convolutions (:func:`fuse_for_inference`)."""
+    ``fuse`` folds batch norms into convolutions (:func:`fuse_for_inference`), ``jit`` then
+    traces and freezes each network for its input shape (:func:`trace_for_inference`)."""
 
     def load(kind: str) -> tuple[nn.Module, Any]:
         net, spec, _ = checkpoint.load(checkpoint.path_for(models_dir, kind), device)
-        return (fuse_for_inference(net) if fuse else net), spec
+        if fuse:
+            net = fuse_for_inference(net)
+        if jit:
+            net = trace_for_inference(net, input_shape(kind, spec), device)
+        return net, spec
 
     tip, tip_spec = load("tip")
     light, light_spec = load("light")
@@ -189,7 +233,7 @@ class Pipeline:
         """Load the networks named by ``cfg`` onto ``cfg.device``."""
         if cfg.device.startswith("cuda") and not torch.cuda.is_available():
             raise ConfigError(f"device {cfg.device!r} requested but CUDA is not available")
-        nets = load_networks(cfg.models_dir, cfg.device)
+        nets = load_networks(cfg.models_dir, cfg.device, jit=cfg.jit)
         return cls(
             nets,
             device=cfg.device,

@@ -69,9 +69,15 @@ class TrainConfig:
     command: str = ""
     overrides: dict[str, Any] = field(default_factory=dict)
     init_from: str = ""
+    """Start from this checkpoint's weights (and spec) instead of a fresh network."""
     photometric: float = 1.0
     """Strength of the appearance augmentation of scene crops (see :func:`photometric`)."""
-    """Start from this checkpoint's weights (and spec) instead of a fresh network."""
+    hue_deg: float = 0.0
+    """Scene tasks: colour augmentation, hue rotated by up to ± this (degrees) and saturation
+    scaled by up to ±``hue_deg``/90 (see :func:`colour_jitter`); 0 = off."""
+    dice_weight: float = 0.0
+    """Light task: weight of the soft Dice loss added to the seed's BCE (0 = BCE alone); see
+    :func:`soft_dice_loss`."""
 
 
 # ---------------------------------------------------------------------------------- the loop
@@ -173,6 +179,29 @@ def photometric(x: torch.Tensor, rng: np.random.Generator, strength: float = 1.0
     noise = torch.from_numpy(rng.standard_normal(x.shape).astype(np.float32)).to(x)
     y = x.clamp(1e-6, 1.0) ** gamma
     return (y * gain * bal + off + sigma * noise).clamp_(0.0, 1.0)
+
+
+def colour_jitter(x: torch.Tensor, rng: np.random.Generator, hue_deg: float) -> torch.Tensor:
+    """Rotate the colours of an RGB batch (N, 3, H, W) in [0, 1] about the grey axis by a random
+    angle in ±``hue_deg`` and scale their saturation (distance from grey) by a random factor in
+    1 ± ``hue_deg``/90, per image. Grey stays grey and the mean level is kept, so the shapes the
+    networks need (the probe, the spot's rim) are unchanged while the tissue's and the halo's
+    tint move: a held-out tissue tints the halo differently (pink on lamb liver, cream on the
+    training samples) and the tip detector had learnt the training tints."""
+    n, c = x.shape[:2]
+    if hue_deg <= 0 or c != 3:
+        return x
+    ang = np.deg2rad(rng.uniform(-hue_deg, hue_deg, n))
+    sat = rng.uniform(max(0.0, 1 - hue_deg / 90), 1 + hue_deg / 90, n)
+    k = np.full(3, 1 / np.sqrt(3))
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    grey = np.full((3, 3), 1 / 3)
+    mats = []
+    for a, sv in zip(ang, sat, strict=True):
+        rot = np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx  # Rodrigues about (1,1,1)
+        mats.append(grey + sv * (rot - grey))  # rotation keeps the grey part; saturation scales the rest
+    m = torch.from_numpy(np.stack(mats).astype(np.float32)).to(x)
+    return torch.einsum("nij,njhw->nihw", m, x).clamp_(0.0, 1.0)
 
 
 def to_batch(imgs: np.ndarray, device: str) -> torch.Tensor:
@@ -341,7 +370,7 @@ def train_tip(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any
                     boxes[k] = (w - boxes[k, 2], boxes[k, 1], w - boxes[k, 0], boxes[k, 3])
             present = ((pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)).astype(np.float32)
             yield (
-                photometric(to_batch(imgs, cfg.device), rng, cfg.photometric),
+                photometric(colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg), rng, cfg.photometric),
                 torch.from_numpy(pts),
                 torch.from_numpy(boxes),
                 torch.from_numpy(present),
@@ -391,7 +420,7 @@ def train_tip_fine(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str
             boxes = np.clip(boxes, 0, size)
             present = np.ones(len(sel), np.float32)
             yield (
-                photometric(to_batch(imgs, cfg.device), rng, cfg.photometric),
+                photometric(colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg), rng, cfg.photometric),
                 torch.from_numpy(pts),
                 torch.from_numpy(boxes),
                 torch.from_numpy(present),
@@ -469,12 +498,16 @@ def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str,
         for sel in _epoch_index(rng, len(tr.images), cfg.batch_size, steps):
             imgs, masks, _, _ = sub_crops(tr, sel, (h, w), centres(tr, sel, rng), rng.random(len(sel)) < 0.5)
             yield (
-                photometric(to_batch(imgs, cfg.device), rng, cfg.photometric),
+                photometric(colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg), rng, cfg.photometric),
                 torch.from_numpy(masks.astype(np.float32)),
             )
 
     def loss_fn(m: nn.Module, b: tuple) -> torch.Tensor:
-        return F.binary_cross_entropy_with_logits(m(b[0])[:, 0], b[1].to(cfg.device))
+        logits, target = m(b[0])[:, 0], b[1].to(cfg.device)
+        loss = F.binary_cross_entropy_with_logits(logits, target)
+        if cfg.dice_weight > 0:
+            loss = loss + cfg.dice_weight * soft_dice_loss(logits, target)
+        return loss
 
     def validate(m: nn.Module) -> tuple[float, dict]:
         dices, jacs = [], []
@@ -488,6 +521,18 @@ def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str,
         return 1.0 - float(np.mean(dices)), {"dice": float(np.mean(dices)), "jaccard": float(np.mean(jacs))}
 
     return model, fit(model, loss_fn, batches, validate, cfg, "light", steps)
+
+
+def soft_dice_loss(logits: torch.Tensor, target: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+    """Mean over the batch of ``1 - soft Dice`` between ``sigmoid(logits)`` and the target masks
+    (N, H, W). Per crop, so a small spot weighs as much as a large one: with BCE alone a
+    one-pixel rim of a 200 px spot is a negligible share of the crop's pixels, yet costs ~0.1
+    of its Dice (the held-out spots were under-segmented by about that rim). ``eps`` keeps an
+    empty crop (no light) finite: its loss falls to 0 as the prediction empties."""
+    p = torch.sigmoid(logits).flatten(1)
+    t = target.flatten(1)
+    inter = (p * t).sum(1)
+    return (1.0 - (2.0 * inter + eps) / (p.sum(1) + t.sum(1) + eps)).mean()
 
 
 def _wrist_inputs(ws: WristSet, idx: np.ndarray, spec: HeightSpec) -> np.ndarray:

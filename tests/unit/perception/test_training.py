@@ -9,7 +9,17 @@ import pytest
 
 from services.perception import checkpoint
 from services.perception.synthetic import write_synthetic
-from services.perception.training import TrainConfig, dice_jaccard, height_metrics, light_offset, train
+import torch
+
+from services.perception.training import (
+    TrainConfig,
+    colour_jitter,
+    dice_jaccard,
+    height_metrics,
+    light_offset,
+    soft_dice_loss,
+    train,
+)
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +56,39 @@ def test_loss_falls_over_a_few_steps(task, tiny, tmp_path) -> None:
     json.dumps(report, default=float)  # the report is JSON-able
 
 
+def test_light_trains_with_the_dice_loss_and_the_colour_augmentation(tiny, tmp_path) -> None:
+    report = train("light", _cfg(tiny, tmp_path, "light", epochs=4, dice_weight=1.0, hue_deg=30.0))
+    losses = [h["loss"] for h in report["history"]]
+    assert losses[-1] < 0.95 * losses[0]
+
+
+def test_colour_jitter_keeps_grey_and_the_mean_level_but_moves_the_tint() -> None:
+    rng = np.random.default_rng(0)
+    grey = torch.full((4, 3, 8, 8), 0.4)
+    assert torch.allclose(colour_jitter(grey, rng, 30.0), grey, atol=1e-6)
+    tint = torch.tensor([0.6, 0.3, 0.2]).view(1, 3, 1, 1).expand(4, 3, 8, 8).contiguous()
+    out = colour_jitter(tint, rng, 30.0)
+    assert torch.allclose(out.mean(1), tint.mean(1), atol=1e-5)  # rotation about grey keeps the level
+    assert float((out - tint).abs().max()) > 0.02  # ... and changes the colour
+    assert torch.equal(colour_jitter(tint, rng, 0.0), tint)  # off
+    one = torch.rand(2, 1, 8, 8)
+    assert torch.equal(colour_jitter(one, rng, 30.0), one)  # grey images untouched
+
+
+def test_soft_dice_loss_weighs_a_small_spot_like_a_large_one() -> None:
+    def crop(radius: int) -> torch.Tensor:
+        yy, xx = torch.meshgrid(torch.arange(64), torch.arange(64), indexing="ij")
+        return (((yy - 32) ** 2 + (xx - 32) ** 2) <= radius**2).float()[None]
+
+    def shrunk_by_one(radius: int) -> torch.Tensor:  # logits of a prediction one pixel short of the rim
+        return (crop(radius - 1) * 20 - 10)
+
+    small, large = (float(soft_dice_loss(shrunk_by_one(r), crop(r))) for r in (6, 24))
+    assert small > 3 * large  # the rim of a small spot is a large share of it
+    assert float(soft_dice_loss(crop(10) * 20 - 10, crop(10))) < 1e-3  # exact prediction
+    assert float(soft_dice_loss(torch.full((1, 64, 64), -20.0), torch.zeros(1, 64, 64))) < 1e-3  # empty, predicted empty
+
+
 def test_spectral_baseline_trains_and_stores_its_normalisation(tiny, tmp_path) -> None:
     report = train("spectral", _cfg(tiny, tmp_path, epochs=2))
     _, spec, meta = checkpoint.load(report["path"])
@@ -73,11 +116,11 @@ def test_metrics_helpers() -> None:
 
 
 @pytest.mark.parametrize("kind", ["tip", "light", "height"])
-def test_fused_networks_give_the_same_outputs(kind) -> None:
+def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     import torch
 
     from services.perception.checkpoint import SPEC_TYPES, build
-    from services.perception.pipeline import fuse_for_inference
+    from services.perception.pipeline import fuse_for_inference, trace_for_inference
 
     torch.manual_seed(0)
     net = build(kind, SPEC_TYPES[kind]()).eval()
@@ -85,11 +128,15 @@ def test_fused_networks_give_the_same_outputs(kind) -> None:
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.5, 0.5)
             m.running_var.uniform_(0.5, 2.0)
-    x = torch.rand(2, 1 if kind == "height" else 3, 64, 64)
+    shape = (1, 1 if kind == "height" else 3, 64, 64)
+    x = torch.rand(shape)
     fused = fuse_for_inference(net)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    traced = trace_for_inference(fused, shape)
+    assert isinstance(traced, torch.jit.ScriptModule)
     with torch.inference_mode():
-        a, b = net(x), fused(x)
-    for u, v in zip(a if isinstance(a, (tuple, list)) else [a], b if isinstance(b, (tuple, list)) else [b],
-                    strict=True):
+        outs = [net(x), fused(x), traced(x)]
+    as_list = [o if isinstance(o, (tuple, list)) else [o] for o in outs]
+    for u, v, w in zip(*as_list, strict=True):
         assert torch.allclose(u, v, atol=1e-4, rtol=1e-4)
+        assert torch.allclose(u, w, atol=1e-4, rtol=1e-4)
