@@ -44,6 +44,11 @@ class LaunchConfig:
     cores_per_service: int = 2
     ready_timeout_s: float = 60.0
     extra_args: dict[str, str] = field(default_factory=dict)
+    nice: dict[str, int] = field(default_factory=dict)
+    """Niceness per program (``nice -n``; missing = 0). The loop's critical path (perception →
+    servo) shares the cores with the twin's rendering, the recorder and spectro: giving those
+    a higher niceness shortens the frame → twist latency (docs/index.md). A negative value
+    needs the privilege; without it ``nice`` warns and runs the program at 0."""
 
     def endpoints(self) -> list[str]:
         """Every service's listen endpoint (the full loopback mesh)."""
@@ -77,6 +82,7 @@ def supervisor_env(cfg: LaunchConfig) -> dict[str, str]:
         env[f"DRS_CPUS_{svc.upper()}"] = cpus
         env[f"DRS_PORT_{svc.upper()}"] = str(cfg.ports[svc])
         env[f"DRS_{svc.upper()}_ARGS"] = cfg.extra_args.get(svc, "")
+        env[f"DRS_NICE_{svc.upper()}"] = str(int(cfg.nice.get(svc, 0)))
     return env
 
 

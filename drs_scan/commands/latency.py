@@ -50,7 +50,7 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
 
     started = time.monotonic()
     load_before = _load()
-    lcfg = launch.load_launch_config()
+    lcfg = launch.load_launch_config(args.launch_set)
     lcfg.run_dir = args.run_dir
     lcfg.ports = launch.free_ports()
     if args.services:
@@ -139,6 +139,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="niceness added to the latency listener's threads (default -10; needs the privilege)")
     p.add_argument("--services", nargs="+", default=None,
                    help="programs to launch (default deploy/launch.yaml: robot_io perception servo spectro recorder)")
+    p.add_argument("--launch-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="deploy/launch.yaml override, e.g. nice.robot_io=10")
     p.add_argument("--robot-set", action="append", default=[], metavar="KEY=VALUE", help="robot_io override")
     p.add_argument("--perception-set", action="append", default=[], metavar="KEY=VALUE", help="perception override")
     p.add_argument("--servo-set", action="append", default=[], metavar="KEY=VALUE", help="servo override")

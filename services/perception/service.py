@@ -287,9 +287,11 @@ class PerceptionService:
             self.infer_once()
 
     def infer_once(self) -> bool:
-        """Process the waiting wrist frame then the waiting scene frame; True if any."""
+        """Process the waiting scene frame then the waiting wrist frame; True if any. The scene
+        first: its features are what servo's next command waits for (the height changes slowly
+        and servo carries it forward by the tip's own z)."""
         did = False
-        for camera, slot in (("wrist", self.wrist_slot), ("scene", self.scene_slot)):
+        for camera, slot in (("scene", self.scene_slot), ("wrist", self.wrist_slot)):
             frame = slot.take()
             if frame is None:
                 continue
