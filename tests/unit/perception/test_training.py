@@ -6,11 +6,10 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from services.perception import checkpoint
 from services.perception.synthetic import write_synthetic
-import torch
-
 from services.perception.training import (
     TrainConfig,
     colour_jitter,
@@ -86,7 +85,7 @@ def test_soft_dice_loss_weighs_a_small_spot_like_a_large_one() -> None:
     small, large = (float(soft_dice_loss(shrunk_by_one(r), crop(r))) for r in (6, 24))
     assert small > 3 * large  # the rim of a small spot is a large share of it
     assert float(soft_dice_loss(crop(10) * 20 - 10, crop(10))) < 1e-3  # exact prediction
-    assert float(soft_dice_loss(torch.full((1, 64, 64), -20.0), torch.zeros(1, 64, 64))) < 1e-3  # empty, predicted empty
+    assert float(soft_dice_loss(torch.full((1, 64, 64), -20.0), torch.zeros(1, 64, 64))) < 1e-3  # none, none
 
 
 def test_spectral_baseline_trains_and_stores_its_normalisation(tiny, tmp_path) -> None:
