@@ -5,7 +5,7 @@
 # The networks' own settings (input sizes, widths, crop placement) travel inside their
 # checkpoints in models_dir; see docs/perception.md.
 device: cpu                 # cpu or cuda (cuda:0, ...)
-num_threads: 2              # torch CPU threads (the service is pinned to 2 cores)
+num_threads: 1              # torch intra-op threads: 1 beats 2 on 2 shared cores (docs/index.md, e2e p99 50 -> 33 ms)
 models_dir: models/perception
 jit: true  # trace + freeze the networks with TorchScript at start-up (~40 % less CPU time)
 publish_hz: 30.0            # predictions for skipped frames are not published closer than 0.9/publish_hz

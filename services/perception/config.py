@@ -115,7 +115,12 @@ class PerceptionConfig:
     """The perception service (``deploy/perception.yaml``)."""
 
     device: str = "cpu"
-    num_threads: int = 2
+    num_threads: int = 1
+    """torch intra-op threads. The service is pinned to 2 cores, but it shares them with the
+    twin's rendering and the other services: two intra-op threads then wait for each other at
+    every op (the second core is busy), and one thread halved the loop's frame → twist latency
+    (p99 50 → 33 ms, ``drs bench latency --perception-set num_threads=1``); alone on its cores,
+    two are ~20 % faster (``drs bench perception --threads 2``)."""
     models_dir: str = "models/perception"
     jit: bool = True
     """Trace and freeze the networks with TorchScript at start-up (``pipeline.trace_for_inference``)."""
