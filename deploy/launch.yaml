@@ -6,4 +6,4 @@ cores_per_service: 2
 ready_timeout_s: 60.0
 # niceness per program (`nice -n`): the twin's rendering, spectro and the recorder yield the
 # cores to the loop's critical path, perception -> servo (docs/index.md, `drs bench latency`)
-nice: {robot_io: 10, spectro: 10, recorder: 10, perception: -5, servo: -5}
+nice: {robot_io: 5, spectro: 10, recorder: 10, perception: -5, servo: -5}
