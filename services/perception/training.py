@@ -204,6 +204,13 @@ def colour_jitter(x: torch.Tensor, rng: np.random.Generator, hue_deg: float) -> 
     return torch.einsum("nij,njhw->nihw", m, x).clamp_(0.0, 1.0)
 
 
+def augment(imgs: np.ndarray, rng: np.random.Generator, cfg: TrainConfig) -> torch.Tensor:
+    """A training batch of scene crops (uint8, N×H×W×3) as float on ``cfg.device``, with the
+    colour (:func:`colour_jitter`) and appearance (:func:`photometric`) augmentation."""
+    x = colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg)
+    return photometric(x, rng, cfg.photometric)
+
+
 def to_batch(imgs: np.ndarray, device: str) -> torch.Tensor:
     """uint8 (N, H, W[, C]) → float (N, C, H, W) in [0, 1]."""
     arr = imgs[..., None] if imgs.ndim == 3 else imgs
@@ -370,7 +377,7 @@ def train_tip(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str, Any
                     boxes[k] = (w - boxes[k, 2], boxes[k, 1], w - boxes[k, 0], boxes[k, 3])
             present = ((pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)).astype(np.float32)
             yield (
-                photometric(colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg), rng, cfg.photometric),
+                augment(imgs, rng, cfg),
                 torch.from_numpy(pts),
                 torch.from_numpy(boxes),
                 torch.from_numpy(present),
@@ -420,7 +427,7 @@ def train_tip_fine(cfg: TrainConfig, spec: TipSpec) -> tuple[nn.Module, dict[str
             boxes = np.clip(boxes, 0, size)
             present = np.ones(len(sel), np.float32)
             yield (
-                photometric(colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg), rng, cfg.photometric),
+                augment(imgs, rng, cfg),
                 torch.from_numpy(pts),
                 torch.from_numpy(boxes),
                 torch.from_numpy(present),
@@ -498,7 +505,7 @@ def train_light(cfg: TrainConfig, spec: LightSpec) -> tuple[nn.Module, dict[str,
         for sel in _epoch_index(rng, len(tr.images), cfg.batch_size, steps):
             imgs, masks, _, _ = sub_crops(tr, sel, (h, w), centres(tr, sel, rng), rng.random(len(sel)) < 0.5)
             yield (
-                photometric(colour_jitter(to_batch(imgs, cfg.device), rng, cfg.hue_deg), rng, cfg.photometric),
+                augment(imgs, rng, cfg),
                 torch.from_numpy(masks.astype(np.float32)),
             )
 

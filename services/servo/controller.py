@@ -341,7 +341,7 @@ class ServoController:
         j_inv = self.estimator.inverse(s)
         if not np.all(np.isfinite(j_inv)):
             raise DrsError("inverse Jacobian is not finite")
-        target, ff = self._scan_target(s, j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, np.zeros(3))
+        target, ff = self._scan_target(j_inv, dt) if self.stage == Stage.SCAN else (self.line.start, np.zeros(3))
         e = feature_error(s, target)
         self._error = e
         h_mm = self.height_now_mm()
@@ -420,7 +420,7 @@ class ServoController:
             raise DrsError("inverse Jacobian gives no motion along the line")
         return u / norm
 
-    def _scan_target(self, s: np.ndarray, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    def _scan_target(self, j_inv: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The scan's image target and feed-forward velocity (m/s, world).
 
         The tip is driven along the line by a Cartesian feed-forward: the horizontal direction
@@ -449,7 +449,7 @@ class ServoController:
             sc.speed_integral = float(np.clip(sc.speed_integral + rel_err * dt * c.scan_speed_ki_per_s,
                                               lo - 1, hi - 1))
             sc.scale = float(np.clip(1.0 + c.scan_speed_kp * rel_err + sc.speed_integral, lo, hi))
-        proj = float(((s[:2] + s[2:]) / 2 - line.start) @ line.direction)
+        proj = float((self._mean_feature() - line.start) @ line.direction)
         sc.sigma_px = float(np.clip(max(sc.sigma_px, proj), 0.0, line.length_px))
         moving = sc.sigma_px < line.length_px
         ff = u * (v_set * sc.scale) if moving else np.zeros(3)
