@@ -46,6 +46,17 @@ def _child_subparsers(
     return parser.add_subparsers(dest=dest, required=True, metavar=dest.upper())
 
 
+def _float_pair(text: str) -> tuple[float, float]:
+    """argparse type of ``LO,HI`` (two numbers, LO <= HI)."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers), got {text!r}") from None
+    if not 0 < lo <= hi:
+        raise argparse.ArgumentTypeError(f"expected 0 < LO <= HI, got {text!r}")
+    return lo, hi
+
+
 _NOT_OPTIONS = {
     "func",
     "env",
@@ -70,6 +81,8 @@ def _command_line(args: argparse.Namespace, *words: str) -> str:
         flag = "--" + key.replace("_", "-")
         if value is True:
             parts.append(flag)
+        elif isinstance(value, tuple):  # e.g. --albedo-range LO,HI
+            parts.extend([flag, ",".join(f"{v:g}" for v in value)])
         elif isinstance(value, list):
             parts.extend(
                 [flag, *(str(v) for v in value)] if key != "spec" else [x for v in value for x in (flag, str(v))]
@@ -91,12 +104,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-fraction", type=float, default=0.15)
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of frames on the held-out samples")
     p.add_argument("--no-spectra", action="store_true", help="skip the spectra of the wrist frames")
+    p.add_argument(
+        "--albedo-range", type=_float_pair, default=None, metavar="LO,HI",
+        help="training splits: scale each sample's colour by a factor in [LO, HI] per frame (e.g. 0.45,1.1 for "
+        "darker and lighter tissue than the twin's samples); the held-out split is never changed",
+    )
+    p.add_argument(
+        "--glow-range", type=_float_pair, default=None, metavar="LO,HI",
+        help="training splits: scale the green and blue of each sample's light-spot colour by factors in "
+        "[LO, HI] per frame (tissue absorbing more or less of the light); the held-out split is never changed",
+    )
+    p.add_argument(
+        "--layout-shift", type=int, default=0, metavar="K",
+        help="rotate the samples' places on the platform by K (the scene camera then sees the training samples "
+        "where the held-out one lies by default; 0 = the twin's layout)",
+    )
     p.set_defaults(func=cmd_generate)
 
     tr = _child_subparsers(sub, "train", "train networks", "train_task")
     for task in ("tip", "tip_fine", "light", "height", "spectral", "all"):
         p = tr.add_parser(task, help=f"train the {task} network" if task != "all" else "train every network")
         p.add_argument("--data", default=DEFAULT_DATA)
+        p.add_argument("--extra-data", nargs="+", default=[], metavar="DIR",
+                       help="more data sets whose train splits are added (validation stays on --data)")
         p.add_argument("--out", default=DEFAULT_MODELS)
         p.add_argument("--epochs", type=int, default=None)
         p.add_argument("--batch-size", type=int, default=None)
@@ -180,6 +210,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         d = TASK_DEFAULTS[task]
         cfg = TrainConfig(
             data_dir=args.data,
+            extra_data_dirs=tuple(args.extra_data),
             out_dir=args.out,
             seed=args.seed,
             device=args.device,
@@ -394,7 +425,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from services.perception.dataset import write_meta
 
     t0 = time.monotonic()
-    gen = TwinDataGenerator(seed=args.seed, spectra=not args.no_spectra)
+    gen = TwinDataGenerator(seed=args.seed, spectra=not args.no_spectra, albedo_range=args.albedo_range,
+                            layout_shift=args.layout_shift, glow_range=args.glow_range)
     try:
         plan = gen.plan(args.test_samples, args.n_scene, args.n_wrist, args.val_fraction, args.test_fraction)
         counts = gen.run(args.out, plan)
@@ -431,12 +463,24 @@ class TwinDataGenerator:
     calibrated DRS spectrum at that height.
     """
 
-    def __init__(self, seed: int, spectra: bool = True) -> None:
+    def __init__(
+        self,
+        seed: int,
+        spectra: bool = True,
+        albedo_range: tuple[float, float] | None = None,
+        layout_shift: int = 0,
+        glow_range: tuple[float, float] | None = None,
+    ) -> None:
         from services.robot_io.sim import MujocoTwin
+        from services.robot_io.sim.config import TwinConfig, shifted_layout
 
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self.twin = MujocoTwin()
+        self.albedo_range = albedo_range
+        self.glow_range = glow_range
+        self.layout_shift = layout_shift
+        cfg = TwinConfig()
+        self.twin = MujocoTwin(TwinConfig(samples=shifted_layout(cfg.samples, layout_shift)))
         self.twin.reset(seed=seed)
         self.spectro = _SpectraModel(seed) if spectra else None
 
@@ -452,6 +496,9 @@ class TwinDataGenerator:
             "class": type(self.twin).__name__,
             "samples": list(self.twin.sample_ids),
             "spectra": self.spectro is not None,
+            "albedo_range": list(self.albedo_range) if self.albedo_range is not None else None,
+            "layout_shift": self.layout_shift,
+            "glow_range": list(self.glow_range) if self.glow_range is not None else None,
         }
 
     def plan(
@@ -501,6 +548,13 @@ class TwinDataGenerator:
             if self.twin.sample_at(x, y) in ("", *allowed):
                 return x, y
 
+    def _randomize(self, split: str) -> None:
+        """Randomise the twin for the next frame (albedo and glow only outside the held-out split)."""
+        if split == "test":
+            self.twin.randomize(self.rng)
+        else:
+            self.twin.randomize(self.rng, albedo_range=self.albedo_range, glow_range=self.glow_range)
+
     def _place(self, x: float, y: float, height_mm: float) -> None:
         z = self.twin.surface_z_m(x, y) + height_mm / 1000.0
         self.twin.place_tip(np.array([x, y, z]))
@@ -523,7 +577,7 @@ class TwinDataGenerator:
         writer = SceneWriter(out, split)
         shape = (480, 640)
         for i in tqdm(range(n), desc=f"scene {split}"):
-            self.twin.randomize(self.rng)
+            self._randomize(split)
             near = self.rng.random() < 0.5
             h = float(self.rng.uniform(-4.0, 6.0) if near else self.rng.uniform(6.0, 50.0))
             anywhere = split != "test" and self.rng.random() < 0.15
@@ -554,6 +608,8 @@ class TwinDataGenerator:
 
         from services.perception.dataset import WristSet, save_wrist
 
+        if n == 0:
+            return 0  # nothing written: a scene-only data set
         per_episode = 40
         images: list[np.ndarray] = []
         heights: list[float] = []
@@ -563,7 +619,7 @@ class TwinDataGenerator:
         ep = 0
         while len(images) < n:
             sample = samples[ep % len(samples)]
-            self.twin.randomize(self.rng)
+            self._randomize(split)
             x, y = self._random_xy(sample)
             k = min(per_episode, n - len(images))
             hs = np.where(self.rng.random(k) < 0.5, self.rng.uniform(-5.0, 5.0, k), self.rng.uniform(-10.0, 40.0, k))

@@ -15,6 +15,7 @@ Splits: ``train``, ``val`` (random part of the training samples) and ``test`` (h
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -194,6 +195,47 @@ def load_wrist(root: str | Path, split: str) -> WristSet:
     spectra = z["spectra"] if "spectra" in z.files else None
     wl = z["wavelength_nm"] if "wavelength_nm" in z.files else None
     return WristSet(z["images"], z["height_mm"].astype(np.float64), z["sample"].astype(str), spectra, wl)
+
+
+def concat_scene(sets: Sequence[SceneSet]) -> SceneSet:
+    """One scene set of the frames of ``sets`` in order (labels concatenated, images still read
+    from their own directories)."""
+    if not sets:
+        raise ConfigError("no scene sets to concatenate")
+    shapes = {s.masks.shape[1:] for s in sets if len(s.masks)}
+    if len(shapes) > 1:
+        raise ConfigError(f"scene sets of different frame sizes {sorted(shapes)}")
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(s, name) for s in sets])
+
+    return SceneSet(
+        sets[0].root,
+        tip_px=cat("tip_px"),
+        tip_box_px=cat("tip_box_px"),
+        tip_visible=cat("tip_visible"),
+        light_px=cat("light_px"),
+        light_area_px=cat("light_area_px"),
+        masks=cat("masks"),
+        sample=cat("sample"),
+        files=[f for s in sets for f in s.files],
+    )
+
+
+def concat_wrist(sets: Sequence[WristSet]) -> WristSet:
+    """One wrist set of the frames of ``sets`` in order; spectra kept only if every set has them
+    on the same wavelengths."""
+    if not sets:
+        raise ConfigError("no wrist sets to concatenate")
+    wl = sets[0].wavelength_nm
+    same_wl = all(s.spectra is not None and s.wavelength_nm is not None and wl is not None
+                  and np.array_equal(s.wavelength_nm, wl) for s in sets)
+    return WristSet(
+        np.concatenate([s.images for s in sets]),
+        np.concatenate([s.height_mm for s in sets]),
+        np.concatenate([s.sample for s in sets]),
+        np.concatenate([s.spectra for s in sets if s.spectra is not None]) if same_wl else None,
+        wl if same_wl else None,
+    )
 
 
 def write_meta(root: str | Path, meta: dict[str, Any]) -> None:

@@ -36,7 +36,7 @@ from common.errors import ConfigError
 
 from . import checkpoint
 from .config import PROFILES, HeightSpec, LightSpec, SpectralSpec, TipSpec
-from .dataset import SceneSet, WristSet, load_scene, load_wrist
+from .dataset import SceneSet, WristSet, concat_scene, concat_wrist, load_scene, load_wrist
 from .nets.tip import decode, detector_loss
 from .pipeline import largest_blob, wrist_input
 from .spectral import resample
@@ -51,6 +51,9 @@ class TrainConfig:
     """Settings of one training run (``drs train <task> --help`` lists them)."""
 
     data_dir: str = "data/perception"
+    extra_data_dirs: tuple[str, ...] = ()
+    """More data sets whose ``train`` splits are added to ``data_dir``'s (validation stays on
+    ``data_dir``'s ``val``): e.g. frames generated with another seed or ``--albedo-range``."""
     out_dir: str = "models/perception"
     epochs: int = 40
     batch_size: int = 32
@@ -332,8 +335,20 @@ def _tip_points(model: nn.Module, x: torch.Tensor, stride: int, batch: int = 64)
 # ---------------------------------------------------------------------------------- tasks
 
 
+def _load_scene(cfg: TrainConfig, split: str) -> SceneSet:
+    """``split`` of the data set (the training split of the extra data sets added)."""
+    extra = cfg.extra_data_dirs if split == "train" else ()
+    return concat_scene([load_scene(d, split) for d in (cfg.data_dir, *extra)])
+
+
+def _load_wrist(cfg: TrainConfig, split: str) -> WristSet:
+    """As :func:`_load_scene` for the wrist frames."""
+    extra = cfg.extra_data_dirs if split == "train" else ()
+    return concat_wrist([load_wrist(d, split) for d in (cfg.data_dir, *extra)])
+
+
 def _scene_split(cfg: TrainConfig, split: str) -> tuple[SceneSet, np.ndarray]:
-    scene = load_scene(cfg.data_dir, split)
+    scene = _load_scene(cfg, split)
     idx = np.flatnonzero(scene.tip_visible)
     if cfg.limit and split == "train":
         idx = idx[: cfg.limit]
@@ -593,7 +608,7 @@ def _regress(
 
 def train_height(cfg: TrainConfig, spec: HeightSpec) -> tuple[nn.Module, dict[str, Any]]:
     """ResNet-50 on wrist frames resized to ``spec.input_hw`` (Huber loss, near-contact frames weighted ×3)."""
-    tr, va = load_wrist(cfg.data_dir, "train"), load_wrist(cfg.data_dir, "val")
+    tr, va = _load_wrist(cfg, "train"), _load_wrist(cfg, "val")
     idx = np.arange(len(tr)) if not cfg.limit else np.arange(min(cfg.limit, len(tr)))
     x_tr = to_batch(_wrist_inputs(tr, idx, spec), cfg.device)
     x_va = to_batch(_wrist_inputs(va, np.arange(len(va)), spec), cfg.device)
@@ -606,7 +621,7 @@ def train_height(cfg: TrainConfig, spec: HeightSpec) -> tuple[nn.Module, dict[st
 
 def train_spectral(cfg: TrainConfig, spec: SpectralSpec) -> tuple[nn.Module, dict[str, Any]]:
     """1-D ResNet on standardised, resampled spectra (Huber loss)."""
-    tr, va = load_wrist(cfg.data_dir, "train"), load_wrist(cfg.data_dir, "val")
+    tr, va = _load_wrist(cfg, "train"), _load_wrist(cfg, "val")
     if tr.spectra is None or va.spectra is None or tr.wavelength_nm is None or va.wavelength_nm is None:
         raise ConfigError(f"{cfg.data_dir}: the wrist data set has no spectra (regenerate it with spectra)")
     s_tr = resample(tr.wavelength_nm, tr.spectra, spec)
@@ -662,6 +677,7 @@ def train(task: str, cfg: TrainConfig) -> dict[str, Any]:
         "command": cfg.command,
         "seed": cfg.seed,
         "data_dir": cfg.data_dir,
+        "extra_data_dirs": list(cfg.extra_data_dirs),
         "profile": cfg.profile,
         "best_val_score": report["best_val_score"],
         "final": report["history"][-1] if report["history"] else {},

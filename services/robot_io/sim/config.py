@@ -7,7 +7,7 @@ modelling choice rather than a measurement is marked **assumption** and document
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 TextureStyle = Literal["silicone", "folds", "marbled", "glossy_liver"]
@@ -197,3 +197,15 @@ class TwinConfig:
     wrist_camera: WristCameraConfig = field(default_factory=WristCameraConfig)
     lighting: LightingConfig = field(default_factory=LightingConfig)
     samples: dict[str, SampleConfig] = field(default_factory=_default_samples)
+
+
+def shifted_layout(samples: dict[str, SampleConfig], shift: int) -> dict[str, SampleConfig]:
+    """The same samples with their places on the platform rotated: the ``i``-th sample (in the
+    mapping's order) takes the ``offset_xy_m`` of the ``(i + shift) % n``-th. Data sets use it so
+    that every place the scene camera sees tissue at is covered by the training samples too."""
+    names = list(samples)
+    n = len(names)
+    return {
+        name: replace(samples[name], offset_xy_m=samples[names[(i + shift) % n]].offset_xy_m)
+        for i, name in enumerate(names)
+    }

@@ -105,6 +105,8 @@ class MujocoTwin:
                             self.limits.lower_rad, self.limits.upper_rad)
         self._defaults = VisualParams.from_model(self.model, 0)
         self._visual = self._defaults
+        self._glow_scale: dict[str, np.ndarray] = {}
+        """Per-sample factors on the light-spot colour (set by :meth:`randomize`)."""
         self.home_q = self._solve_home()
         self._rng = np.random.default_rng(self.cfg.seed)
         self._q_cmd = self.home_q.copy()
@@ -276,6 +278,8 @@ class MujocoTwin:
         self._rng = np.random.default_rng(self.cfg.seed if seed is None else seed)
         mujoco.mj_resetData(self.model, self.data)
         self._apply_visual(self._defaults)
+        self._glow_scale = {}
+        self._spot_cache = None
         self._steps = 0
         self._teleport(self.home_q)
 
@@ -421,6 +425,9 @@ class MujocoTwin:
         normal = self._surface_normal(centre[0], centre[1])
         sid = self.sample_at(centre[0], centre[1])
         glow = self.cfg.samples[sid].glow_rgb if sid else (1.0, 0.97, 0.92)
+        if sid in self._glow_scale:
+            r, g, b = (float(v) for v in np.clip(np.asarray(glow) * self._glow_scale[sid], 0.0, 1.0))
+            glow = (r, g, b)
         height_mm = dist * 1000.0
         layout = decal_layout(height_mm, self.cfg.probe.tube_diameter_m / 2, glow, lc)
         return LightSpot(centre, normal, height_mm, layout)
@@ -504,10 +511,23 @@ class MujocoTwin:
 
     # ------------------------------------------------------------------ randomisation
 
-    def randomize(self, rng: np.random.Generator | None = None) -> None:
+    def randomize(
+        self,
+        rng: np.random.Generator | None = None,
+        *,
+        albedo_range: tuple[float, float] | None = None,
+        glow_range: tuple[float, float] | None = None,
+    ) -> None:
         """Randomise lighting (intensity, direction), sample tint and texture scale and the
-        scene camera pose (a few mm, tenths of a degree). :meth:`reset` restores defaults."""
+        scene camera pose (a few mm, tenths of a degree). For data sets also: ``albedo_range``
+        (lo, hi) scales each sample's colour by one factor drawn in it (darker or lighter
+        tissue than the twin's samples); ``glow_range`` scales the green and blue of each
+        sample's light-spot colour by factors drawn in it (tissue that absorbs more or less of
+        the probe's light: the spot's brightness no longer tells the tissue). :meth:`reset`
+        restores defaults."""
         rng = rng if rng is not None else self._rng
+        self._glow_scale = {}
+        self._spot_cache = None
         m, lc, sc = self.model, self.cfg.lighting, self.cfg.scene_camera
         d0 = self._defaults
         gain = rng.uniform(*lc.intensity_range)
@@ -523,7 +543,11 @@ class MujocoTwin:
         for sid in self.sample_ids:
             mat = self._sample_mat[sid]
             m.mat_rgba[mat, :3] = d0.mat_rgba[mat, :3] * rng.uniform(1 - lc.tint_range, 1 + lc.tint_range, 3)
+            if albedo_range is not None:
+                m.mat_rgba[mat, :3] = np.clip(m.mat_rgba[mat, :3] * rng.uniform(*albedo_range), 0.0, 1.0)
             m.mat_texrepeat[mat, :] = rng.uniform(*lc.texture_scale_range)
+            if glow_range is not None:
+                self._glow_scale[sid] = np.array([1.0, *rng.uniform(*glow_range, 2)])
         cam = self._scene_cam
         m.cam_pos[cam] = d0.cam_pos[cam] + rng.uniform(-sc.jitter_pos_m, sc.jitter_pos_m, 3)
         jitter = np.zeros(4)

@@ -6,7 +6,16 @@ import numpy as np
 import pytest
 
 from common.errors import ConfigError
-from services.perception.dataset import SceneWriter, WristSet, load_scene, load_wrist, mask_centre, save_wrist
+from services.perception.dataset import (
+    SceneWriter,
+    WristSet,
+    concat_scene,
+    concat_wrist,
+    load_scene,
+    load_wrist,
+    mask_centre,
+    save_wrist,
+)
 
 
 def test_mask_centre_is_the_centre_of_mass() -> None:
@@ -18,17 +27,22 @@ def test_mask_centre_is_the_centre_of_mass() -> None:
     assert np.isnan(u) and area == 0.0
 
 
-def test_scene_round_trip(tmp_path) -> None:
-    w = SceneWriter(tmp_path, "train")
-    rng = np.random.default_rng(0)
+def _write_scene(root, n: int, seed: int = 0) -> list[np.ndarray]:
+    w = SceneWriter(root, "train")
+    rng = np.random.default_rng(seed)
     masks = []
-    for k in range(3):
+    for k in range(n):
         rgb = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
         m = rng.random((48, 64)) > 0.7
         masks.append(m)
         w.add(rgb, tip_px=(10.0 + k, 20.0), tip_box_px=(5.0, 0.0, 15.0, 20.0), tip_visible=k != 1, mask=m,
               sample=f"s{k}")
-    assert w.close((48, 64)) == 3
+    assert w.close((48, 64)) == n
+    return masks
+
+
+def test_scene_round_trip(tmp_path) -> None:
+    masks = _write_scene(tmp_path, 3)
     s = load_scene(tmp_path, "train")
     assert len(s) == 3 and s.image(2).shape == (48, 64, 3)
     assert np.array_equal(s.masks[1], masks[1])
@@ -51,3 +65,27 @@ def test_missing_split_is_a_clear_error(tmp_path) -> None:
         load_scene(tmp_path, "test")
     with pytest.raises(ConfigError):
         load_wrist(tmp_path, "test")
+
+
+def test_concatenated_scene_sets_keep_each_frame_with_its_labels(tmp_path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write_scene(a, 2, seed=1)
+    masks_b = _write_scene(b, 3, seed=2)
+    both = concat_scene([load_scene(a, "train"), load_scene(b, "train")])
+    assert len(both) == 5 and len(both.masks) == 5 and both.tip_px.shape == (5, 2)
+    assert np.array_equal(both.masks[3], masks_b[1])
+    assert np.array_equal(both.image(4), load_scene(b, "train").image(2))
+    assert list(both.tip_visible) == [True, False, True, False, True]
+
+
+def test_concatenated_wrist_sets_drop_spectra_unless_all_have_them() -> None:
+    def ws(n: int, spectra: bool) -> WristSet:
+        return WristSet(np.zeros((n, 4, 4), np.uint8), np.arange(n, dtype=float), np.array(["a"] * n),
+                        np.ones((n, 3), np.float32) if spectra else None, np.arange(3.0) if spectra else None)
+
+    both = concat_wrist([ws(2, True), ws(3, True)])
+    assert len(both) == 5 and both.spectra is not None and both.spectra.shape == (5, 3)
+    assert list(both.height_mm) == [0, 1, 0, 1, 2]
+    assert concat_wrist([ws(2, True), ws(3, False)]).spectra is None
+    with pytest.raises(ConfigError):
+        concat_wrist([])

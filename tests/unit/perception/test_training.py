@@ -12,6 +12,8 @@ from services.perception import checkpoint
 from services.perception.synthetic import write_synthetic
 from services.perception.training import (
     TrainConfig,
+    _load_scene,
+    _load_wrist,
     colour_jitter,
     dice_jaccard,
     height_metrics,
@@ -139,3 +141,14 @@ def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     for u, v, w in zip(*as_list, strict=True):
         assert torch.allclose(u, v, atol=1e-4, rtol=1e-4)
         assert torch.allclose(u, w, atol=1e-4, rtol=1e-4)
+
+
+def test_extra_data_sets_add_to_the_training_split_only(tiny, tmp_path) -> None:
+    extra = tmp_path / "extra"
+    write_synthetic(extra, n_scene=10, n_wrist=48, seed=5)
+    base, more = TrainConfig(data_dir=str(tiny)), TrainConfig(data_dir=str(tiny), extra_data_dirs=(str(extra),))
+    for load in (_load_scene, _load_wrist):
+        n_extra = len(load(TrainConfig(data_dir=str(extra)), "train"))
+        assert n_extra > 0
+        assert len(load(more, "train")) == len(load(base, "train")) + n_extra
+        assert len(load(more, "val")) == len(load(base, "val"))  # validation stays on --data

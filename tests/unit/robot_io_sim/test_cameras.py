@@ -134,3 +134,34 @@ def test_randomize_changes_the_scene_and_reset_restores_it(twin: MujocoTwin) -> 
     twin.reset()
     np.testing.assert_allclose(twin.project_scene_px(point), px0)
     assert np.array_equal(twin.cameras["scene"].grab(), img0)
+
+
+def test_randomize_with_an_albedo_range_darkens_the_samples(twin: MujocoTwin) -> None:
+    mats = [twin._sample_mat[s] for s in twin.sample_ids]
+    base = twin.model.mat_rgba[mats, :3].copy()
+    twin.randomize(np.random.default_rng(3))
+    tint_only = twin.model.mat_rgba[mats, :3] / base
+    twin.randomize(np.random.default_rng(3), albedo_range=(0.4, 0.5))
+    dark = twin.model.mat_rgba[mats, :3] / base
+    twin.reset()
+    assert np.all((tint_only >= 0.9 - 1e-6) & (tint_only <= 1.1 + 1e-6))  # tint alone: +-10 %
+    assert np.all((dark >= 0.4 * 0.9 - 1e-6) & (dark <= 0.5 * 1.1 + 1e-6))  # and one factor in [0.4, 0.5]
+    np.testing.assert_allclose(twin.model.mat_rgba[mats, :3], base)
+
+
+def test_randomize_with_a_glow_range_recolours_the_spot_and_reset_restores_it(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "rump_steak", 5.0))
+    base = twin.light_spot().layout
+    assert base is not None
+    twin.randomize(np.random.default_rng(4), glow_range=(0.5, 0.6))
+    dim = twin.light_spot().layout
+    assert dim is not None
+    opaque = base.rgba[:, 3] == 1.0  # discs of the glow colour itself (saturated ones aside)
+    assert np.all(dim.rgba[:, 0] == base.rgba[:, 0])  # red kept
+    assert np.all(dim.rgba[opaque, 1] < base.rgba[opaque, 1] + 1e-9)
+    assert np.any(dim.rgba[:, 1:3] < 0.8 * base.rgba[:, 1:3])
+    twin.reset()
+    twin.place_tip(above(twin, "rump_steak", 5.0))
+    again = twin.light_spot().layout
+    assert again is not None
+    np.testing.assert_allclose(again.rgba, base.rgba)

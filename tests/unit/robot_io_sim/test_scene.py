@@ -105,3 +105,22 @@ def test_bad_commands_are_rejected(twin: MujocoTwin) -> None:
         twin.set_sample("pork_belly")
     with pytest.raises(ValidationError):
         twin.place_tip(np.array([0.6, 0.0]))
+
+
+def test_a_shifted_layout_moves_every_sample_to_the_next_place() -> None:
+    from services.robot_io.sim.config import shifted_layout
+
+    base = TwinConfig().samples
+    names = list(base)
+    for shift in (1, 2, 3):
+        moved = shifted_layout(base, shift)
+        assert list(moved) == names
+        for i, name in enumerate(names):
+            assert moved[name].offset_xy_m == base[names[(i + shift) % 4]].offset_xy_m
+            assert moved[name].colour_rgb == base[name].colour_rgb  # only the place changes
+    assert shifted_layout(base, 4) == base
+    with MujocoTwin(TwinConfig(samples=shifted_layout(base, 1), render_threads=False)) as tw:
+        lamb = tw.samples["lamb_liver"].centre_xy_m
+        assert tw.sample_at(*lamb) == "lamb_liver"
+        np.testing.assert_allclose(np.subtract(lamb, TwinConfig().platform_centre_m[:2]),
+                                   base[names[0]].offset_xy_m, atol=1e-9)
