@@ -46,3 +46,11 @@ def test_bench_reports_cpu_latency_and_rate(trained, tmp_path) -> None:
     res = json.loads(out.read_text())
     assert res["cpu_fps"] > 0 and res["cpu_latency_ms_p95"] >= res["cpu_latency_ms_p50"] > 0
     assert res["cpu_threaded_frames"] == 9
+
+
+@pytest.mark.parametrize("text", ["0.5", "a,b", "1.2,0.5", "0,1", "1,2,3"])
+def test_a_bad_range_option_is_refused_with_its_reason(text, capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["dataset", "generate", "--albedo-range", text])
+    assert exc.value.code == 2
+    assert "LO" in capsys.readouterr().err
