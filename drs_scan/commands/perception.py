@@ -479,8 +479,7 @@ class TwinDataGenerator:
         self.albedo_range = albedo_range
         self.glow_range = glow_range
         self.layout_shift = layout_shift
-        cfg = TwinConfig()
-        self.twin = MujocoTwin(TwinConfig(samples=shifted_layout(cfg.samples, layout_shift)))
+        self.twin = MujocoTwin(TwinConfig(samples=shifted_layout(TwinConfig().samples, layout_shift)))
         self.twin.reset(seed=seed)
         self.spectro = _SpectraModel(seed) if spectra else None
 

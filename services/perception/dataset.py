@@ -205,6 +205,7 @@ def concat_scene(sets: Sequence[SceneSet]) -> SceneSet:
     shapes = {s.masks.shape[1:] for s in sets if len(s.masks)}
     if len(shapes) > 1:
         raise ConfigError(f"scene sets of different frame sizes {sorted(shapes)}")
+
     def cat(name: str) -> np.ndarray:
         return np.concatenate([getattr(s, name) for s in sets])
 

@@ -335,16 +335,19 @@ def _tip_points(model: nn.Module, x: torch.Tensor, stride: int, batch: int = 64)
 # ---------------------------------------------------------------------------------- tasks
 
 
+def _split_dirs(cfg: TrainConfig, split: str) -> tuple[str, ...]:
+    """The data sets ``split`` is read from: ``data_dir``, and the extra ones for ``train``."""
+    return (cfg.data_dir, *cfg.extra_data_dirs) if split == "train" else (cfg.data_dir,)
+
+
 def _load_scene(cfg: TrainConfig, split: str) -> SceneSet:
-    """``split`` of the data set (the training split of the extra data sets added)."""
-    extra = cfg.extra_data_dirs if split == "train" else ()
-    return concat_scene([load_scene(d, split) for d in (cfg.data_dir, *extra)])
+    """``split``'s scene frames (see :func:`_split_dirs`)."""
+    return concat_scene([load_scene(d, split) for d in _split_dirs(cfg, split)])
 
 
 def _load_wrist(cfg: TrainConfig, split: str) -> WristSet:
-    """As :func:`_load_scene` for the wrist frames."""
-    extra = cfg.extra_data_dirs if split == "train" else ()
-    return concat_wrist([load_wrist(d, split) for d in (cfg.data_dir, *extra)])
+    """``split``'s wrist frames (see :func:`_split_dirs`)."""
+    return concat_wrist([load_wrist(d, split) for d in _split_dirs(cfg, split)])
 
 
 def _scene_split(cfg: TrainConfig, split: str) -> tuple[SceneSet, np.ndarray]:
