@@ -144,13 +144,40 @@ class Supervisor:
                 rows[parts[0]] = parts[1].strip()
         return rows
 
-    def shutdown(self) -> None:
-        """Stop every program and supervisord."""
-        if self.running():
-            self.ctl("shutdown")
-            deadline = time.monotonic() + 30
-            while self.running() and time.monotonic() < deadline:
-                time.sleep(0.2)
+    def daemon_pid(self) -> int | None:
+        """supervisord's pid from its pidfile in the run directory (None if there is none)."""
+        try:
+            text = (self.run_dir / "supervisord.pid").read_text().strip()
+        except OSError:
+            return None
+        return int(text) if text.isdigit() else None
+
+    def shutdown(self, timeout_s: float = 30.0) -> None:
+        """Stop every program and supervisord, and wait until supervisord has exited: it stops
+        answering on its socket while it still stops its programs and holds the socket, and a
+        supervisord started in that window refuses to start ("already listening")."""
+        if not self.running():
+            return
+        pid = self.daemon_pid()
+        self.ctl("shutdown")
+        deadline = time.monotonic() + timeout_s
+        while (self.running() or _alive(pid)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        if _alive(pid):
+            log.warning("supervisord (pid %s) still running %.0f s after shutdown", pid, timeout_s)
+
+
+def _alive(pid: int | None) -> bool:
+    """True if a process with this pid exists (False for None)."""
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def renice(pid: int | None, increment: int, all_threads: bool) -> None:

@@ -170,6 +170,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=0, help="evaluate at most this many scene frames")
     p.set_defaults(func=cmd_eval)
 
+    p = pc.add_parser("ensemble", help="average separately trained height regressors into one checkpoint")
+    p.add_argument("members", nargs="+", metavar="CHECKPOINT", help="single height checkpoints (same spec)")
+    p.add_argument("--out", required=True, metavar="FILE",
+                   help="the ensemble checkpoint, e.g. models/perception/height.pt")
+    p.set_defaults(func=cmd_ensemble)
+
     b = add_bench(sub, "perception", "perception latency and rate (all networks + filters)", cmd_bench)
     b.add_argument("--models", default=DEFAULT_MODELS)
     b.add_argument("--data", default=DEFAULT_DATA, help="frames to run on (synthetic if absent)")
@@ -279,6 +285,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(text + "\n")
+    return 0
+
+
+def cmd_ensemble(args: argparse.Namespace) -> int:
+    """``drs perception ensemble``: one height checkpoint that averages the given members."""
+    from services.perception import checkpoint
+
+    if any(Path(m).resolve() == Path(args.out).resolve() for m in args.members):
+        from common.errors import ConfigError
+
+        raise ConfigError(f"--out {args.out} is also a member: write the ensemble to another file")
+    model, spec = checkpoint.ensemble(args.members, args.out)
+    n = sum(p.numel() for p in model.parameters())
+    print(f"{args.out}: height ensemble of {spec.members} ({n} params) from {' '.join(args.members)}")
     return 0
 
 

@@ -4,7 +4,7 @@ A checkpoint is a ``torch.save`` of a plain dict ``{"kind", "spec", "state_dict"
 (loaded with ``weights_only=True``: no pickled code). ``spec`` is the dataclass spec of
 :mod:`.config` as a mapping, so a checkpoint rebuilds its own network whatever the defaults.
 Files in ``models_dir``: ``tip.pt`` (coarse), ``tip_fine.pt``, ``light.pt``, ``height.pt``,
-``spectral.pt``.
+``spectral.pt``. ``height.pt`` may hold a deep ensemble (``spec.members`` > 1, :func:`ensemble`).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from common.config import from_dict
 from common.errors import ConfigError
 
 from .config import HeightSpec, LightSpec, SpectralSpec, TipSpec
-from .nets import TipDetector, UNetResNet34, resnet1d_spectral, resnet50_height
+from .nets import MeanEnsemble, TipDetector, UNetResNet34, resnet1d_spectral, resnet50_height
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +42,8 @@ def build(kind: str, spec: Any) -> nn.Module:
     if kind == "light":
         return UNetResNet34(width_mult=spec.width_mult, input_norm=spec.input_norm)
     if kind == "height":
+        if spec.members > 1:
+            return MeanEnsemble([resnet50_height(spec.width_mult) for _ in range(spec.members)])
         return resnet50_height(spec.width_mult)
     if kind == "spectral":
         return resnet1d_spectral(spec.width_mult)
@@ -86,3 +88,28 @@ def load(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Any, dict[st
         raise ConfigError(f"{p}: weights do not fit the {kind} network of its spec: {exc}") from exc
     model.to(device).eval()
     return model, spec, dict(ckpt.get("meta", {}))
+
+
+def ensemble(paths: list[str | Path], out: str | Path, kind: str = "height") -> tuple[nn.Module, Any]:
+    """Write to ``out`` one checkpoint of ``kind`` whose network is the mean of the single
+    networks in ``paths`` (:class:`~.nets.MeanEnsemble`; same spec apart from ``members``). Its
+    meta lists each member's source file and meta (training command, history). Returns the
+    ensemble and its spec."""
+    if kind != "height":
+        raise ConfigError(f"ensembles are built for the height regressor only, not {kind!r}")
+    if len(paths) < 2:
+        raise ConfigError(f"an ensemble needs two or more member checkpoints, got {len(paths)}")
+    nets, specs, metas = zip(*(load(p) for p in paths), strict=True)
+    for p, spec in zip(paths, specs, strict=True):
+        if not isinstance(spec, HeightSpec):
+            raise ConfigError(f"{p} is not a {kind} checkpoint")
+        if spec.members != 1:
+            raise ConfigError(f"{p} is already an ensemble ({spec.members} members): give its single members")
+        if spec != specs[0]:
+            raise ConfigError(f"{p}: spec {spec} differs from {paths[0]}'s {specs[0]}: members must share one spec")
+    spec = dataclasses.replace(specs[0], members=len(paths))
+    model = MeanEnsemble([n.cpu() for n in nets])
+    meta = {"members": [{"source": str(p), "meta": m} for p, m in zip(paths, metas, strict=True)]}
+    save(out, kind, spec, model, meta)
+    log.info("%s: ensemble of %d %s networks", out, len(paths), kind)
+    return model.eval(), spec

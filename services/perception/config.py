@@ -49,6 +49,9 @@ class HeightSpec:
     width; empty = the whole frame), taken before resizing to ``input_hw``."""
     scale_mm: float = 10.0
     offset_mm: float = 0.0
+    members: int = 1
+    """Networks of this spec averaged into one height (a deep ensemble of separately trained
+    regressors, built with ``drs perception ensemble``); 1 = a single network."""
 
 
 @dataclass

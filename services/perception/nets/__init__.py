@@ -1,10 +1,11 @@
 """Torch networks of the perception service (all trained from scratch, nothing downloaded)."""
 
-from .regressors import ResNetRegressor, resnet1d_spectral, resnet50_height
+from .regressors import MeanEnsemble, ResNetRegressor, resnet1d_spectral, resnet50_height
 from .tip import TipDetection, TipDetector, decode, detector_loss
 from .unet import UNetResNet34
 
 __all__ = [
+    "MeanEnsemble",
     "ResNetRegressor",
     "TipDetection",
     "TipDetector",

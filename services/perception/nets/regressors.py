@@ -39,6 +39,21 @@ class ResNetRegressor(nn.Module):
         return self.head(y).squeeze(1)
 
 
+class MeanEnsemble(nn.Module):
+    """Regressors of one architecture, trained apart, run on the same input: the mean of their
+    (N,) outputs. Averaging members whose errors are not fully correlated lowers the error's
+    spread (a deep ensemble); each member keeps its own weights under ``members.<i>``."""
+
+    def __init__(self, members: list[nn.Module]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        self.members = nn.ModuleList(members)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m(x) for m in self.members]).mean(0)
+
+
 def resnet50_height(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:
     """ResNet-50 (Bottleneck [3, 4, 6, 3]) with a linear head: wrist image → height."""
     return ResNetRegressor(block="bottleneck", layers=(3, 4, 6, 3), width_mult=width_mult, in_ch=in_ch, dim=2)
@@ -47,3 +62,4 @@ def resnet50_height(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:
 def resnet1d_spectral(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:
     """1-D ResNet-18 (BasicBlock [2, 2, 2, 2]) with a linear head: spectrum → height."""
     return ResNetRegressor(block="basic", layers=(2, 2, 2, 2), width_mult=width_mult, in_ch=in_ch, dim=1)
+

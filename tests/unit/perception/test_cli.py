@@ -54,3 +54,22 @@ def test_a_bad_range_option_is_refused_with_its_reason(text, capsys) -> None:
         main(["dataset", "generate", "--albedo-range", text])
     assert exc.value.code == 2
     assert "LO" in capsys.readouterr().err
+
+
+def test_a_height_ensemble_runs_through_eval_and_refuses_to_overwrite_a_member(trained, tmp_path, capsys) -> None:
+    data, models = trained
+    ens = tmp_path / "models"
+    ens.mkdir()
+    for kind in ("tip", "tip_fine", "light", "spectral"):
+        (ens / f"{kind}.pt").write_bytes((models / f"{kind}.pt").read_bytes())
+    height = str(models / "height.pt")
+    assert main(["train", "height", "--data", str(data), "--out", str(tmp_path / "b"), "--epochs", "1",
+                 "--steps-per-epoch", "2", "--batch-size", "4", "--seed", "1", "--spec", "input_hw=[32,32]"]) == 0
+    other = str(tmp_path / "b" / "height.pt")
+    assert main(["perception", "ensemble", height, height, "--out", height]) == 1
+    assert "also a member" in capsys.readouterr().err
+    assert main(["perception", "ensemble", height, other, "--out", str(ens / "height.pt")]) == 0
+    assert "height ensemble of 2" in capsys.readouterr().out
+    out = tmp_path / "eval.json"
+    assert main(["perception", "eval", "--data", str(data), "--models", str(ens), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["wrist_frames"] == 24
