@@ -153,7 +153,8 @@ def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, A
     except (AnalysisError, ValueError) as exc:
         return {"error": str(exc)}
     return {"rmse": res.rmse * 1e3, "angle": res.angle_deg, "sigma_manual": res.sigma_manual * 1e2,
-            "sigma_auto": res.sigma_auto * 1e2, "n_manual": res.n_manual, "n_auto": res.n_auto,
+            "sigma_auto": res.sigma_auto * 1e2, "rmse_l2": res.rmse_l2 * 1e3, "n_channels": res.n_channels,
+            "n_manual": res.n_manual, "n_auto": res.n_auto,
             "intensity_pct_manual": res.intensity_pct_manual, "intensity_pct_auto": res.intensity_pct_auto}
 
 
@@ -233,15 +234,20 @@ def tables(result: dict[str, Any]) -> str:
         out.append(f"| {sample} | {_f(at['median'])} | {_f(at['p90'])} | {_f(ae['median'])} / {_f(ae['max'])} | "
                    f"{_f(ah['median'])} / {_f(ah['max'])} |")
     out += ["", "## Table II: spectra, manual vs automatic — ours / seed", "",
-            "| sample | RMSE ×1e-3 | angle | σ_M ×1e-2 | σ_A ×1e-2 | σ_A < σ_M |", "|---|---|---|---|---|---|"]
+            "RMSE per channel (ours over the spectrometer's channels); ‖Δ‖₂ = the same difference as a norm "
+            "(RMSE × √channels), beside the seed's RMSE read that way (the reading its angles fit, in degrees: "
+            "docs/evaluation.md).", "",
+            "| sample | RMSE ×1e-3 | angle (°) | σ_M ×1e-2 | σ_A ×1e-2 | σ_A < σ_M | ‖Δ‖₂ ×1e-3 |",
+            "|---|---|---|---|---|---|---|"]
     for sample, b in result["samples"].items():
         sp, seed = b["spectra"], SEED_TABLE_II.get(sample, (float("nan"),) * 4)
         if "error" in sp:
-            out.append(f"| {sample} | {sp['error']} | | | | |")
+            out.append(f"| {sample} | {sp['error']} | | | | | |")
             continue
         ours = (sp["rmse"], sp["angle"], sp["sigma_manual"], sp["sigma_auto"])
         cells = " | ".join(f"{_f(o, 3)} / {_f(s, 3)}" for o, s in zip(ours, seed, strict=True))
-        out.append(f"| {sample} | {cells} | {'yes' if sp['sigma_auto'] < sp['sigma_manual'] else 'no'} |")
+        l2 = f"{_f(sp.get('rmse_l2'), 2)} / {_f(seed[0], 3)}"
+        out.append(f"| {sample} | {cells} | {'yes' if sp['sigma_auto'] < sp['sigma_manual'] else 'no'} | {l2} |")
     if result.get("ablation"):
         ab = result["ablation"]
         out += ["", f"## Height compensation off: {ab['trials']} trials, success {_f(100 * ab['success_rate'], 0)} % "

@@ -4,8 +4,14 @@ For each sample present in both sets:
 
 - ``rmse``: root mean square difference between the mean fingerprints ``mean(mu_f[A])`` and
   ``mean(mu_f[M])`` over wavelength;
+- ``rmse_l2``: the same difference as a Euclidean norm, ``rmse * sqrt(n_channels)`` (no
+  division by the channel count, so independent of the spectrometer's grid); for unit-norm
+  fingerprints it is the chord of the angle, ≈ the angle in radians. Three of the seed's four
+  Table II rows obey ``angle ≈ RMSE`` read this way with the angle in degrees (0.073° vs
+  1.288e-3 rad = 0.074°, 0.119 vs 0.121, 0.222 vs 0.252; the liver phantom's row does not fit
+  any one reading), so this is the most likely meaning of the seed's "RMSE" (docs/evaluation.md);
 - ``angle_deg``: spectral angle between the two mean fingerprints, in degrees (the seed gives no
-  unit; degrees is an **assumption** that makes its values plausible);
+  unit; degrees fits its values, above);
 - ``sigma_manual`` / ``sigma_auto``: standard deviation of the fingerprints of one set, taken per
   wavelength over the spectra (ddof = 1) and averaged over wavelength;
 - intensity ``mu_i`` distributions with their 25th, 50th and 75th percentiles.
@@ -66,6 +72,8 @@ class SampleComparison:
     n_auto: int
     rmse: float
     angle_deg: float
+    rmse_l2: float
+    n_channels: int
     sigma_manual: float
     sigma_auto: float
     intensity_pct_manual: list[float]
@@ -105,6 +113,7 @@ def compare_sets(sample_id: str, manual: SpectraSet, auto: SpectraSet) -> Sample
         sample_id=sample_id, n_manual=manual.n, n_auto=auto.n,
         rmse=float(np.sqrt(np.mean((mean_a - mean_m) ** 2))),
         angle_deg=spectral_angle_deg(mean_a, mean_m),
+        rmse_l2=float(np.linalg.norm(mean_a - mean_m)), n_channels=int(mean_m.size),
         sigma_manual=float(std_m.mean()), sigma_auto=float(std_a.mean()),
         intensity_pct_manual=np.percentile(manual.intensities, PERCENTILES).tolist(),
         intensity_pct_auto=np.percentile(auto.intensities, PERCENTILES).tolist(),
@@ -208,8 +217,8 @@ def markdown_table(results: list[SampleComparison]) -> str:
     """Table II of the seed (RMSE ×1e-3, angle, σ_M ×1e-2, σ_A ×1e-2; lower σ in bold), then the
     intensity quartiles and counts."""
     lines = [
-        "| Sample | RMSE (×10⁻³) ↓ | θ (°) ↓ | σ_M (×10⁻²) ↓ | σ_A (×10⁻²) ↓ |",
-        "|---|---|---|---|---|",
+        "| Sample | RMSE (×10⁻³) ↓ | θ (°) ↓ | σ_M (×10⁻²) ↓ | σ_A (×10⁻²) ↓ | ‖Δ‖₂ (×10⁻³) ↓ |",
+        "|---|---|---|---|---|---|",
     ]
     for r in results:
         sm, sa = f"{r.sigma_manual * 1e2:.2f}", f"{r.sigma_auto * 1e2:.2f}"
@@ -217,7 +226,8 @@ def markdown_table(results: list[SampleComparison]) -> str:
             sa = f"**{sa}**"
         elif r.sigma_manual < r.sigma_auto:
             sm = f"**{sm}**"
-        lines.append(f"| {display_name(r.sample_id)} | {r.rmse * 1e3:.3f} | {r.angle_deg:.3f} | {sm} | {sa} |")
+        lines.append(f"| {display_name(r.sample_id)} | {r.rmse * 1e3:.3f} | {r.angle_deg:.3f} | {sm} | {sa} | "
+                     f"{r.rmse_l2 * 1e3:.2f} |")
     lines += [
         "",
         "| Sample | n_M | n_A | μ_i[M] 25/50/75 % | μ_i[A] 25/50/75 % |",

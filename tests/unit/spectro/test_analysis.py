@@ -50,6 +50,11 @@ def test_rmse_and_angle_of_a_known_shape_difference():
     cos = mean_a @ mean_m / np.linalg.norm(mean_a) / np.linalg.norm(mean_m)
     assert r.angle_deg == pytest.approx(np.degrees(np.arccos(cos)))
     assert r.rmse > 1e-4 and r.angle_deg > 0.1
+    assert r.n_channels == WL.size
+    assert r.rmse_l2 == pytest.approx(np.linalg.norm(mean_a - mean_m))
+    assert r.rmse_l2 == pytest.approx(r.rmse * np.sqrt(WL.size))
+    # unit-norm means: the norm of the difference is the chord of the angle between them
+    assert r.rmse_l2 == pytest.approx(2 * np.sin(np.radians(r.angle_deg) / 2), rel=0.02)
 
 
 def test_only_scan_spectra_of_auto_files_count_and_manual_falls_back_to_all():
@@ -104,7 +109,7 @@ def test_report_has_the_seed_table_and_plots(tmp_path):
     assert "| Lamb Liver |" in md and "| Rump Steak |" in md and "RMSE (×10⁻³)" in md
     row = next(line for line in md.splitlines() if line.startswith("| Lamb Liver | "))
     r = results[0]
-    assert f"{r.rmse * 1e3:.3f}" in row and f"{r.angle_deg:.3f}" in row
+    assert f"{r.rmse * 1e3:.3f}" in row and f"{r.angle_deg:.3f}" in row and f"{r.rmse_l2 * 1e3:.2f} |" in row
     lower = min(r.sigma_manual, r.sigma_auto)
     assert f"**{lower * 1e2:.2f}**" in row
     for key in ("fingerprint_png", "intensity_png"):

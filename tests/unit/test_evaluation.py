@@ -1,0 +1,43 @@
+"""The campaign's spectra figures and the seed's tables as ``drs eval`` prints them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.schemas import Spectrum
+from drs_scan.evaluation import SEED_TABLE_II, spectra_figures, tables
+
+WL = np.linspace(468.0, 720.0, 200)
+
+
+def _spectra(seed: int, stage: str, tilt: float) -> list[Spectrum]:
+    rng = np.random.default_rng(seed)
+    base = (0.2 + 0.2 * np.tanh((WL - 590) / 15)) * (1 + tilt * (WL - 590) / 250)
+    return [Spectrum(i, i, WL, mu, float(mu.mean()), stage, "L", [0.0, 0.0, 0.0], 20000, "SIM:1",
+                     sample_id="liver_phantom") for i, mu in enumerate(base + rng.normal(0, 0.005, (30, WL.size)))]
+
+
+def _block(spectra: dict) -> dict:
+    stat = {"median": 1.0, "p90": 2.0, "max": 3.0, "mean": 1.0}
+    return {"trials": 12, "success_rate": 1.0, "approach_time_s": stat, "approach_end_px": stat,
+            "approach_height_err_mm": stat, "track_err_px": {"tip": stat, "light": stat},
+            "speed_mm_s": {"mean": 5.0, "std": 0.05}, "spectra": spectra}
+
+
+def test_spectra_figures_carry_the_channel_free_difference_in_the_seeds_units() -> None:
+    sp = spectra_figures(_spectra(1, "manual", 0.0), _spectra(2, "scan", 0.05))
+    assert sp["n_channels"] == WL.size and sp["n_manual"] == 30 and sp["n_auto"] == 30
+    assert sp["rmse_l2"] == pytest.approx(sp["rmse"] * np.sqrt(WL.size))  # both ×1e-3
+    assert sp["rmse_l2"] * 1e-3 == pytest.approx(np.radians(sp["angle"]), rel=0.05)  # ≈ the angle, radians
+
+
+def test_table_ii_shows_ours_beside_the_seed_in_both_readings() -> None:
+    sp = spectra_figures(_spectra(1, "manual", 0.0), _spectra(2, "scan", 0.05))
+    text = tables({"samples": {"liver_phantom": _block(sp)}})
+    row = next(line for line in text.splitlines() if line.startswith("| liver_phantom |") and "×" not in line
+               and line.count("|") == 8)
+    seed_rmse, seed_angle = SEED_TABLE_II["liver_phantom"][:2]
+    assert f"{sp['rmse']:.3f} / {seed_rmse:.3f}" in row and f"{sp['angle']:.3f} / {seed_angle:.3f}" in row
+    assert row.rstrip().endswith(f"| {sp['rmse_l2']:.2f} / {seed_rmse:.3f} |")
+    assert "‖Δ‖₂ ×1e-3" in text
