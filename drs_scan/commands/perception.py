@@ -57,6 +57,17 @@ def _float_pair(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _mm_range(text: str) -> tuple[float, float]:
+    """argparse type of ``LO,HI`` millimetres (two numbers, LO < HI, negative allowed)."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers, mm), got {text!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise argparse.ArgumentTypeError(f"expected finite LO < HI, got {text!r}")
+    return lo, hi
+
+
 _NOT_OPTIONS = {
     "func",
     "env",
@@ -81,8 +92,8 @@ def _command_line(args: argparse.Namespace, *words: str) -> str:
         flag = "--" + key.replace("_", "-")
         if value is True:
             parts.append(flag)
-        elif isinstance(value, tuple):  # e.g. --albedo-range LO,HI
-            parts.extend([flag, ",".join(f"{v:g}" for v in value)])
+        elif isinstance(value, tuple):  # e.g. --albedo-range LO,HI; =-1,1 so argparse reads a negative LO
+            parts.append(f"{flag}={','.join(f'{v:g}' for v in value)}")
         elif isinstance(value, list):
             parts.extend(
                 [flag, *(str(v) for v in value)] if key != "spec" else [x for v in value for x in (flag, str(v))]
@@ -113,6 +124,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--glow-range", type=_float_pair, default=None, metavar="LO,HI",
         help="training splits: scale the green and blue of each sample's light-spot colour by factors in "
         "[LO, HI] per frame (tissue absorbing more or less of the light); the held-out split is never changed",
+    )
+    p.add_argument(
+        "--scene-height-range", type=_mm_range, default=None, metavar="LO,HI",
+        help="scene frames: tip height above the surface drawn in [LO, HI] mm (e.g. -1,1 for frames in "
+        "contact, where servo settles; all over the samples); default: half within -4..6 mm, half 6..50 mm",
     )
     p.add_argument(
         "--layout-shift", type=int, default=0, metavar="K",
@@ -446,7 +462,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
     t0 = time.monotonic()
     gen = TwinDataGenerator(seed=args.seed, spectra=not args.no_spectra, albedo_range=args.albedo_range,
-                            layout_shift=args.layout_shift, glow_range=args.glow_range)
+                            layout_shift=args.layout_shift, glow_range=args.glow_range,
+                            scene_height_range_mm=args.scene_height_range)
     try:
         plan = gen.plan(args.test_samples, args.n_scene, args.n_wrist, args.val_fraction, args.test_fraction)
         counts = gen.run(args.out, plan)
@@ -473,7 +490,8 @@ class TwinDataGenerator:
 
     Scene frames: for each frame the twin is randomised (lighting, texture, camera jitter), a
     sample is chosen, and the tip is placed straight down at a random point over it, from 4 mm
-    pressed in to 50 mm above the surface (half the frames within 6 mm of contact). Labels: tip
+    pressed in to 50 mm above the surface (half the frames within 6 mm of contact; or in
+    ``scene_height_range_mm``). Labels: tip
     point (projected probe-tip centre) and box (visible tip end), light mask (segmentation
     render of the light decal, occlusion included).
 
@@ -490,6 +508,7 @@ class TwinDataGenerator:
         albedo_range: tuple[float, float] | None = None,
         layout_shift: int = 0,
         glow_range: tuple[float, float] | None = None,
+        scene_height_range_mm: tuple[float, float] | None = None,
     ) -> None:
         from services.robot_io.sim import MujocoTwin
         from services.robot_io.sim.config import TwinConfig, shifted_layout
@@ -499,6 +518,7 @@ class TwinDataGenerator:
         self.albedo_range = albedo_range
         self.glow_range = glow_range
         self.layout_shift = layout_shift
+        self.scene_height_range_mm = scene_height_range_mm
         self.twin = MujocoTwin(TwinConfig(samples=shifted_layout(TwinConfig().samples, layout_shift)))
         self.twin.reset(seed=seed)
         self.spectro = _SpectraModel(seed) if spectra else None
@@ -518,6 +538,7 @@ class TwinDataGenerator:
             "albedo_range": list(self.albedo_range) if self.albedo_range is not None else None,
             "layout_shift": self.layout_shift,
             "glow_range": list(self.glow_range) if self.glow_range is not None else None,
+            "scene_height_range_mm": list(self.scene_height_range_mm) if self.scene_height_range_mm else None,
         }
 
     def plan(
@@ -597,9 +618,10 @@ class TwinDataGenerator:
         shape = (480, 640)
         for i in tqdm(range(n), desc=f"scene {split}"):
             self._randomize(split)
-            near = self.rng.random() < 0.5
-            h = float(self.rng.uniform(-4.0, 6.0) if near else self.rng.uniform(6.0, 50.0))
-            anywhere = split != "test" and self.rng.random() < 0.15
+            h = self._scene_height_mm()
+            # training frames over the bare platform too, but not for in-contact sets (the probe
+            # cannot press into the rigid platform: its tip would be hidden inside it)
+            anywhere = split != "test" and self.scene_height_range_mm is None and self.rng.random() < 0.15
             xy = self._platform_xy(samples) if anywhere else self._random_xy(samples[i % len(samples)])
             self._place(*xy, h)
             rgb = self.twin.cameras["scene"].grab()
@@ -618,6 +640,13 @@ class TwinDataGenerator:
                 sample=truth.sample_id or "platform",
             )
         return writer.close(shape)
+
+    def _scene_height_mm(self) -> float:
+        """Tip height above the surface for one scene frame (mm)."""
+        if self.scene_height_range_mm is not None:
+            return float(self.rng.uniform(*self.scene_height_range_mm))
+        near = self.rng.random() < 0.5
+        return float(self.rng.uniform(-4.0, 6.0) if near else self.rng.uniform(6.0, 50.0))
 
     # -------------------------------------------------------------- wrist
 

@@ -73,3 +73,19 @@ def test_a_height_ensemble_runs_through_eval_and_refuses_to_overwrite_a_member(t
     out = tmp_path / "eval.json"
     assert main(["perception", "eval", "--data", str(data), "--models", str(ens), "--json", str(out)]) == 0
     assert json.loads(out.read_text())["wrist_frames"] == 24
+
+
+def test_the_recorded_generate_command_parses_back_with_a_negative_height_range() -> None:
+    import shlex
+
+    from drs_scan.cli import build_parser
+    from drs_scan.commands.perception import _command_line
+
+    parser = build_parser()
+    args = parser.parse_args(["dataset", "generate", "--scene-height-range=-1.5,1.5", "--albedo-range", "0.5,1.2"])
+    assert args.scene_height_range == (-1.5, 1.5)
+    line = _command_line(args, "dataset", "generate")
+    again = parser.parse_args(shlex.split(line)[1:])
+    assert again.scene_height_range == (-1.5, 1.5) and again.albedo_range == (0.5, 1.2)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["dataset", "generate", "--scene-height-range=2,1"])
