@@ -20,6 +20,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib import patheffects  # noqa: E402
 
 from .metrics import TrialResult, score_trial, summarise  # noqa: E402
 from .session import LineRecord, Session, decode_jpeg_rgb, lines_of, load_session  # noqa: E402
@@ -41,7 +42,9 @@ def plot_uv(session: Session, rec: LineRecord, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(8, 6))
     if session.first_scene_jpeg is not None:
         ax.imshow(decode_jpeg_rgb(session.first_scene_jpeg))
-    ax.plot(*np.stack([rec.start_px, rec.end_px]).T, "w--", lw=1.5, label="target line")
+    # drawn over the paths (which follow it closely), white with a dark edge to show on any tissue
+    ax.plot(*np.stack([rec.start_px, rec.end_px]).T, "w--", lw=1.5, label="target line", zorder=5,
+            path_effects=[patheffects.withStroke(linewidth=3, foreground="black")])
     if len(rec.features_tip_px):
         ax.plot(*rec.features_tip_px.T, "-", color="tab:cyan", lw=1, label="tip (perception)")
         ax.plot(*rec.features_light_px.T, "-", color="tab:orange", lw=1, label="light centre (perception)")
