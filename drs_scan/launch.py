@@ -161,7 +161,8 @@ class Supervisor:
         pid = self.daemon_pid()
         self.ctl("shutdown")
         deadline = time.monotonic() + timeout_s
-        while (self.running() or _alive(pid)) and time.monotonic() < deadline:
+        # the pid tells when it has exited; without a pidfile, ask its socket (a subprocess each time)
+        while (_alive(pid) if pid is not None else self.running()) and time.monotonic() < deadline:
             time.sleep(0.2)
         if _alive(pid):
             log.warning("supervisord (pid %s) still running %.0f s after shutdown", pid, timeout_s)

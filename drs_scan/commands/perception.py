@@ -46,12 +46,18 @@ def _child_subparsers(
     return parser.add_subparsers(dest=dest, required=True, metavar=dest.upper())
 
 
-def _float_pair(text: str) -> tuple[float, float]:
-    """argparse type of ``LO,HI`` (two numbers, LO <= HI)."""
+def _two_numbers(text: str, what: str = "") -> tuple[float, float]:
+    """``LO,HI`` as two floats (argparse error otherwise)."""
     try:
         lo, hi = (float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers), got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers{what}), got {text!r}") from None
+    return lo, hi
+
+
+def _float_pair(text: str) -> tuple[float, float]:
+    """argparse type of ``LO,HI`` (two numbers, 0 < LO <= HI: scale factors)."""
+    lo, hi = _two_numbers(text)
     if not 0 < lo <= hi:
         raise argparse.ArgumentTypeError(f"expected 0 < LO <= HI, got {text!r}")
     return lo, hi
@@ -59,10 +65,7 @@ def _float_pair(text: str) -> tuple[float, float]:
 
 def _mm_range(text: str) -> tuple[float, float]:
     """argparse type of ``LO,HI`` millimetres (two numbers, LO < HI, negative allowed)."""
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers, mm), got {text!r}") from None
+    lo, hi = _two_numbers(text, ", mm")
     if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
         raise argparse.ArgumentTypeError(f"expected finite LO < HI, got {text!r}")
     return lo, hi

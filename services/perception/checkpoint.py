@@ -90,19 +90,17 @@ def load(path: str | Path, device: str = "cpu") -> tuple[nn.Module, Any, dict[st
     return model, spec, dict(ckpt.get("meta", {}))
 
 
-def ensemble(paths: list[str | Path], out: str | Path, kind: str = "height") -> tuple[nn.Module, Any]:
-    """Write to ``out`` one checkpoint of ``kind`` whose network is the mean of the single
+def ensemble(paths: list[str | Path], out: str | Path) -> tuple[nn.Module, HeightSpec]:
+    """Write to ``out`` one height checkpoint whose network is the mean of the single height
     networks in ``paths`` (:class:`~.nets.MeanEnsemble`; same spec apart from ``members``). Its
     meta lists each member's source file and meta (training command, history). Returns the
     ensemble and its spec."""
-    if kind != "height":
-        raise ConfigError(f"ensembles are built for the height regressor only, not {kind!r}")
     if len(paths) < 2:
         raise ConfigError(f"an ensemble needs two or more member checkpoints, got {len(paths)}")
     nets, specs, metas = zip(*(load(p) for p in paths), strict=True)
     for p, spec in zip(paths, specs, strict=True):
         if not isinstance(spec, HeightSpec):
-            raise ConfigError(f"{p} is not a {kind} checkpoint")
+            raise ConfigError(f"{p} is not a height checkpoint")
         if spec.members != 1:
             raise ConfigError(f"{p} is already an ensemble ({spec.members} members): give its single members")
         if spec != specs[0]:
@@ -110,6 +108,6 @@ def ensemble(paths: list[str | Path], out: str | Path, kind: str = "height") -> 
     spec = dataclasses.replace(specs[0], members=len(paths))
     model = MeanEnsemble([n.cpu() for n in nets])
     meta = {"members": [{"source": str(p), "meta": m} for p, m in zip(paths, metas, strict=True)]}
-    save(out, kind, spec, model, meta)
-    log.info("%s: ensemble of %d %s networks", out, len(paths), kind)
+    save(out, "height", spec, model, meta)
+    log.info("%s: ensemble of %d height networks", out, len(paths))
     return model.eval(), spec

@@ -72,8 +72,6 @@ class SampleComparison:
     n_auto: int
     rmse: float
     angle_deg: float
-    rmse_l2: float
-    n_channels: int
     sigma_manual: float
     sigma_auto: float
     intensity_pct_manual: list[float]
@@ -86,10 +84,21 @@ class SampleComparison:
     intensities_manual: np.ndarray
     intensities_auto: np.ndarray
 
+    @property
+    def n_channels(self) -> int:
+        """Wavelength channels of the comparison."""
+        return int(self.wavelength_nm.size)
+
+    @property
+    def rmse_l2(self) -> float:
+        """``‖mean_a − mean_m‖₂`` = ``rmse · √n_channels`` (see the module docstring)."""
+        return float(self.rmse * np.sqrt(self.n_channels))
+
     def summary(self) -> dict[str, Any]:
         """The scalar results (JSON-friendly)."""
         d = asdict(self)
-        return {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
+        out = {k: v for k, v in d.items() if not isinstance(v, np.ndarray)}
+        return {**out, "rmse_l2": self.rmse_l2, "n_channels": self.n_channels}
 
 
 def fingerprint_std(fps: np.ndarray) -> np.ndarray:
@@ -113,7 +122,6 @@ def compare_sets(sample_id: str, manual: SpectraSet, auto: SpectraSet) -> Sample
         sample_id=sample_id, n_manual=manual.n, n_auto=auto.n,
         rmse=float(np.sqrt(np.mean((mean_a - mean_m) ** 2))),
         angle_deg=spectral_angle_deg(mean_a, mean_m),
-        rmse_l2=float(np.linalg.norm(mean_a - mean_m)), n_channels=int(mean_m.size),
         sigma_manual=float(std_m.mean()), sigma_auto=float(std_a.mean()),
         intensity_pct_manual=np.percentile(manual.intensities, PERCENTILES).tolist(),
         intensity_pct_auto=np.percentile(auto.intensities, PERCENTILES).tolist(),

@@ -62,4 +62,3 @@ def resnet50_height(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:
 def resnet1d_spectral(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:
     """1-D ResNet-18 (BasicBlock [2, 2, 2, 2]) with a linear head: spectrum → height."""
     return ResNetRegressor(block="basic", layers=(2, 2, 2, 2), width_mult=width_mult, in_ch=in_ch, dim=1)
-
