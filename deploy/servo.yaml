@@ -38,6 +38,7 @@ height_pid:
   max_speed_m_s: 0.012
   d_filter_s: 0.05
   integrate_band_mm: 2.0
+  reset_at_touch_down: true
 mixer:
   samples:
     liver_phantom:
@@ -69,7 +70,7 @@ mixer:
   consistent_px: 1.5
 stages:
   approach_tol_px: 1.0
-  height_band_mm: 0.5
+  height_band_mm: 0.3
   dwell_s: 0.3
   settle_filter_s: 0.1
   approach_timeout_s: 30.0

@@ -495,8 +495,10 @@ class TwinDataGenerator:
     sample is chosen, and the tip is placed straight down at a random point over it, from 4 mm
     pressed in to 50 mm above the surface (half the frames within 6 mm of contact; or in
     ``scene_height_range_mm``). Labels: tip
-    point (projected probe-tip centre) and box (visible tip end), light mask (segmentation
-    render of the light decal, occlusion included).
+    point (projected probe-tip centre) and box (visible tip end), light mask (the whole light
+    decal: a segmentation render without the arm and probe, so the part of the spot the probe
+    hides from the camera is labelled too, and the mask's centre is where the light meets the
+    tissue rather than the centre of its visible crescent).
 
     Wrist frames follow the seed's protocol: episodes of vertical sweeps, probe straight down,
     from 10 mm pressed in to 40 mm above the contact plane (half the heights within ±5 mm),
@@ -542,6 +544,8 @@ class TwinDataGenerator:
             "layout_shift": self.layout_shift,
             "glow_range": list(self.glow_range) if self.glow_range is not None else None,
             "scene_height_range_mm": list(self.scene_height_range_mm) if self.scene_height_range_mm else None,
+            "light_label": "whole",
+            "scene_decal_on_sight_line": self.twin.cfg.light.scene_decal_on_sight_line,
         }
 
     def plan(
@@ -603,12 +607,9 @@ class TwinDataGenerator:
         self.twin.place_tip(np.array([x, y, z]))
 
     def _labels(self) -> tuple[np.ndarray, Any]:
-        """(light mask, tip box) from one segmentation render when the twin offers it."""
-        labels = getattr(self.twin, "scene_labels", None)
-        if labels is not None:
-            lab = labels()
-            return lab.light_mask, lab.tip_box_px
-        return self.twin.scene_light_mask(), self.twin.tip_box_px()
+        """(whole light mask, tip box) from the twin's segmentation renders."""
+        lab = self.twin.scene_labels(whole_spot=True)
+        return lab.light_whole_mask, lab.tip_box_px
 
     def scene_split(self, out: str, split: str, samples: list[str], n: int) -> int:
         """Render ``n`` scene frames of ``samples`` into ``out/scene/<split>`` (training splits:
@@ -617,7 +618,7 @@ class TwinDataGenerator:
 
         from services.perception.dataset import SceneWriter
 
-        writer = SceneWriter(out, split)
+        writer = SceneWriter(out, split, light_label="whole")
         shape = (480, 640)
         for i in tqdm(range(n), desc=f"scene {split}"):
             self._randomize(split)

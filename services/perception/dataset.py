@@ -5,7 +5,9 @@ evaluation). Everything lives under one root directory (default ``data/perceptio
     scene/<split>/000000.png ...   640×480 RGB scene frames
     scene/<split>/labels.npz       tip_px (N,2), tip_box_px (N,4: u1 v1 u2 v2), tip_visible (N,),
                                    light_px (N,2: centre of mass of the mask), light_area_px (N,),
-                                   masks (bit-packed (N,H,W) bool), sample (N,) str
+                                   masks (bit-packed (N,H,W) bool), sample (N,) str,
+                                   light_label ("whole": the whole illuminated area, the part
+                                   the probe hides included; absent in older sets = "visible")
     wrist/<split>.npz              images (N,h,w) uint8, height_mm (N,), sample (N,) str,
                                    optional spectra (N,L) float32 and wavelength_nm (L,)
 
@@ -26,6 +28,9 @@ import numpy as np
 from common.errors import ConfigError
 
 SPLITS = ("train", "val", "test")
+LIGHT_LABELS = ("whole", "visible")
+"""What a light mask covers: the whole illuminated area (the part the probe hides from the
+camera included) or only its visible part (data sets before 2026-12-18)."""
 
 
 def mask_centre(mask: np.ndarray) -> tuple[tuple[float, float], float]:
@@ -49,6 +54,8 @@ class SceneSet:
     masks: np.ndarray
     sample: np.ndarray
     files: list[Path] = field(default_factory=list)
+    light_label: str = "whole"
+    """What the light masks cover (:data:`LIGHT_LABELS`)."""
 
     def __len__(self) -> int:
         return len(self.files)
@@ -70,7 +77,10 @@ class SceneSet:
 class SceneWriter:
     """Appends scene frames and labels to ``root/scene/<split>``; :meth:`close` writes labels.npz."""
 
-    def __init__(self, root: str | Path, split: str) -> None:
+    def __init__(self, root: str | Path, split: str, light_label: str = "whole") -> None:
+        if light_label not in LIGHT_LABELS:
+            raise ConfigError(f"light_label must be one of {LIGHT_LABELS}, not {light_label!r}")
+        self.light_label = light_label
         self.dir = Path(root) / "scene" / split
         self.dir.mkdir(parents=True, exist_ok=True)
         self.rows: dict[str, list[Any]] = {
@@ -116,6 +126,7 @@ class SceneWriter:
             self.dir / "labels.npz",
             masks=np.stack(self.masks) if n else np.zeros((0, shape_hw[0], (shape_hw[1] + 7) // 8), np.uint8),
             shape_hw=np.asarray(shape_hw),
+            light_label=np.asarray(self.light_label),
             **arrays,
         )
         return n
@@ -143,6 +154,7 @@ def load_scene(root: str | Path, split: str) -> SceneSet:
         masks,
         z["sample"].astype(str),
         files,
+        str(z["light_label"]) if "light_label" in z.files else "visible",
     )
 
 
@@ -205,6 +217,10 @@ def concat_scene(sets: Sequence[SceneSet]) -> SceneSet:
     shapes = {s.masks.shape[1:] for s in sets if len(s.masks)}
     if len(shapes) > 1:
         raise ConfigError(f"scene sets of different frame sizes {sorted(shapes)}")
+    labels = {s.light_label for s in sets}
+    if len(labels) > 1:
+        raise ConfigError(f"scene sets with different light labels {sorted(labels)} "
+                          f"({[str(s.root) for s in sets]}): regenerate the older ones")
 
     def cat(name: str) -> np.ndarray:
         return np.concatenate([getattr(s, name) for s in sets])
@@ -219,6 +235,7 @@ def concat_scene(sets: Sequence[SceneSet]) -> SceneSet:
         masks=cat("masks"),
         sample=cat("sample"),
         files=[f for s in sets for f in s.files],
+        light_label=sets[0].light_label,
     )
 
 

@@ -78,6 +78,7 @@ class HeightPidConfig:
     max_speed_m_s: float = 0.012
     d_filter_s: float = 0.05
     integrate_band_mm: float = 2.0  # the integral runs only while |h* - h| <= this (anti-windup)
+    reset_at_touch_down: bool = True  # drop the integral's downward part when h first reaches h*
 
 
 @dataclass
@@ -154,7 +155,7 @@ class StageConfig:
     """
 
     approach_tol_px: float = 1.0
-    height_band_mm: float = 0.5
+    height_band_mm: float = 0.3
     dwell_s: float = 0.3
     settle_filter_s: float = 0.1  # low-pass (robot time) on the feature error for the settle check
     approach_timeout_s: float = 30.0

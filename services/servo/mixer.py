@@ -38,21 +38,32 @@ class HeightCompensator:
 
     The integral only runs while ``|h* - h| <= integrate_band_mm`` (conditional integration):
     during a descent from far above, an integral of the large error would otherwise saturate and
-    press the probe in after touch-down until it unwound."""
+    press the probe in after touch-down until it unwound. With ``reset_at_touch_down`` the
+    first time the height reaches ``h*`` after :meth:`reset` (the touch-down), the integral's
+    downward part is dropped: what the last ``integrate_band_mm`` of the descent wound up would
+    otherwise press the probe in at the scan's start. The integral still builds up to hold the
+    probe down against a steady upward push before touch-down (a hover above ``h*``)."""
 
     def __init__(self, cfg: HeightPidConfig) -> None:
         self.band_mm = cfg.integrate_band_mm
+        self.reset_at_touch_down = cfg.reset_at_touch_down
         self.pid = Pid(PidGains(kp=cfg.kp_m_s_per_mm, ki=cfg.ki_m_s2_per_mm, kd=cfg.kd_m_per_mm,
                                 integral_limit=cfg.integral_limit_mm_s, output_limit=cfg.max_speed_m_s,
                                 d_filter_s=cfg.d_filter_s))
+        self.touched_down = False
 
     def reset(self) -> None:
-        """Forget the PID state."""
+        """Forget the PID state (and the touch-down)."""
         self.pid.reset()
+        self.touched_down = False
 
     def action(self, height_mm: float, h_star_mm: float, dt_s: float) -> np.ndarray:
         """(3,) world velocity, only z non-zero."""
         err = h_star_mm - height_mm
+        if err >= 0.0 and not self.touched_down:
+            self.touched_down = True
+            if self.reset_at_touch_down:
+                self.pid.integral = np.maximum(self.pid.integral, 0.0)
         vz = float(self.pid.update(err, dt_s, integrate=abs(err) <= self.band_mm)[0])
         return np.array([0.0, 0.0, vz])
 

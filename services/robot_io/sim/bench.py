@@ -57,8 +57,7 @@ def _loop_rtf(twin: MujocoTwin, seconds: float, asynchronous: bool) -> dict[str,
                 for fut in pending:  # the previous frames must be done before new ones are queued
                     fut.result()
                 frames += len(pending)
-                snap = twin.snapshot()
-                pending = [cam.submit(snap) for cam in twin.cameras.values()]
+                pending = [cam.submit() for cam in twin.cameras.values()]
             else:
                 for cam in twin.cameras.values():
                     cam.grab()
@@ -92,26 +91,29 @@ def wrist_separation(twin: MujocoTwin, step_mm: float = 1.0) -> dict[str, float]
 def decal_fit(twin: MujocoTwin, per_sample: int = 12) -> dict[str, float]:
     """How well the flat light decal sits on the uneven tissue, over random tip positions on
     each sample at heights 0, 10, 20 and 40 mm: how far it floats above the surface at its centre
-    (mm), and how far the light-mask centroid lies from the truth light pixel (px)."""
+    (mm), and how far the centroids of the light masks (visible part; whole spot, the data sets'
+    label) lie from the truth light pixel (px)."""
     rng = np.random.default_rng(0)
     lifts: list[float] = []
-    offsets: dict[float, list[float]] = {0.0: [], 40.0: []}
+    offsets: dict[tuple[str, float], list[float]] = {(m, h): [] for m in ("", "whole_") for h in (0.0, 40.0)}
     for sid in twin.sample_ids:
         g = twin.samples[sid]
         for k in range(per_sample):
             x, y = np.array(g.centre_xy_m) + rng.uniform(-0.025, 0.025, 2)
             h = (0.0, 10.0, 20.0, 40.0)[k % 4]
             twin.place_tip(np.array([x, y, twin.surface_z_m(x, y) + h / 1000.0]))
-            snap = twin.snapshot()
+            snap = twin.scene_snapshot()
             lifts.append(float(snap.decal_pos[0, 2]) * 1e3)
-            if h in offsets:
-                vs, us = np.nonzero(twin.scene_labels(snap).light_mask)
+            if h in (0.0, 40.0):
+                labels = twin.scene_labels(snap, whole_spot=True)
                 u, v = twin.truth().light_px
-                offsets[h].append(float(np.hypot(us.mean() - u, vs.mean() - v)))
+                for m, mask in (("", labels.light_mask), ("whole_", labels.light_whole_mask)):
+                    vs, us = np.nonzero(mask)
+                    offsets[(m, h)].append(float(np.hypot(us.mean() - u, vs.mean() - v)))
     out = {"lift_median_mm": round(float(np.median(lifts)), 2), "lift_max_mm": round(max(lifts), 2)}
-    for h, values in offsets.items():
-        out[f"mask_centroid_offset_h{int(h)}_median_px"] = round(float(np.median(values)), 2)
-        out[f"mask_centroid_offset_h{int(h)}_max_px"] = round(max(values), 2)
+    for (m, h), values in offsets.items():
+        out[f"{m}mask_centroid_offset_h{int(h)}_median_px"] = round(float(np.median(values)), 2)
+        out[f"{m}mask_centroid_offset_h{int(h)}_max_px"] = round(max(values), 2)
     return out
 
 

@@ -112,6 +112,12 @@ class LightConfig:
     level at the spot edge."""
     max_range_m: float = 0.25
     """Beyond this distance along the probe axis no spot is drawn."""
+    scene_decal_on_sight_line: bool = True
+    """The flat decal floats above bumpy tissue (so the surface does not poke through it), which
+    would show the scene camera the spot up to ~1.5 px away from where the probe axis meets the
+    tissue. With this on, the scene camera's decal slides along that camera's line of sight to
+    the true centre, so it is seen where the light meets the tissue (the wrist camera keeps the
+    decal along the surface normal)."""
 
 
 @dataclass

@@ -117,22 +117,24 @@ class RenderWorker:
         self._exposure = exposure
         self._version = -1
         self._renderer: mujoco.Renderer | None = None
-        self._queue: queue.Queue[tuple[RenderSnapshot, bool, Future] | None] = queue.Queue()
+        self._queue: queue.Queue[tuple[RenderSnapshot, bool, tuple[int, ...], Future] | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._closed = False
         if threaded:
             self._thread = threading.Thread(target=self._serve, name=f"render-{camera}", daemon=True)
             self._thread.start()
 
-    def submit(self, snapshot: RenderSnapshot, segmentation: bool = False) -> Future:
-        """Queue ``snapshot`` for rendering; the future's result is a :class:`Frame`."""
+    def submit(self, snapshot: RenderSnapshot, segmentation: bool = False,
+               hidden_groups: tuple[int, ...] = ()) -> Future:
+        """Queue ``snapshot`` for rendering, leaving out the geoms of ``hidden_groups`` (MJCF geom
+        groups, :mod:`services.robot_io.sim.mjcf`); the future's result is a :class:`Frame`."""
         if self._closed:
             raise SimulationError(f"render worker {self.camera!r} is closed")
         fut: Future = Future()
         if self._thread is None:
-            self._run_one(snapshot, segmentation, fut)
+            self._run_one(snapshot, segmentation, hidden_groups, fut)
         else:
-            self._queue.put((snapshot, segmentation, fut))
+            self._queue.put((snapshot, segmentation, tuple(hidden_groups), fut))
         return fut
 
     def close(self) -> None:
@@ -161,11 +163,12 @@ class RenderWorker:
                 self._renderer.close()
                 self._renderer = None
 
-    def _run_one(self, snapshot: RenderSnapshot, segmentation: bool, fut: Future) -> None:
+    def _run_one(self, snapshot: RenderSnapshot, segmentation: bool, hidden_groups: tuple[int, ...],
+                 fut: Future) -> None:
         if not fut.set_running_or_notify_cancel():
             return
         try:
-            fut.set_result(Frame(snapshot.stamp_ns, self._render(snapshot, segmentation)))
+            fut.set_result(Frame(snapshot.stamp_ns, self._render(snapshot, segmentation, hidden_groups)))
         except Exception as exc:  # handed to the waiting caller, not swallowed
             log.exception("rendering camera %s failed", self.camera)
             fut.set_exception(exc)
@@ -175,7 +178,7 @@ class RenderWorker:
             self._renderer = mujoco.Renderer(self._model, self.height, self.width)
         return self._renderer
 
-    def _render(self, snap: RenderSnapshot, segmentation: bool) -> np.ndarray:
+    def _render(self, snap: RenderSnapshot, segmentation: bool, hidden_groups: tuple[int, ...] = ()) -> np.ndarray:
         renderer = self._ensure_renderer()
         if snap.visual.version != self._version:
             snap.visual.apply_to(self._model, self._exposure)
@@ -187,7 +190,12 @@ class RenderWorker:
         m.geom_pos[ids], m.geom_size[ids], m.geom_rgba[ids] = snap.decal_pos, snap.decal_size, snap.decal_rgba
         mujoco.mj_kinematics(m, d)
         mujoco.mj_camlight(m, d)
-        renderer.update_scene(d, camera=self._cam_id)
+        option = None
+        if hidden_groups:
+            option = mujoco.MjvOption()
+            for g in hidden_groups:
+                option.geomgroup[g] = 0
+        renderer.update_scene(d, camera=self._cam_id, scene_option=option)
         if segmentation:
             renderer.enable_segmentation_rendering()
             try:
@@ -237,11 +245,11 @@ class SimCamera:
         """The current frame (renders now and waits): uint8 (H, W, 3) RGB or (H, W) grey."""
         return self.submit().result().image
 
-    def segment(self, snapshot: RenderSnapshot | None = None) -> Frame:
-        """Segmentation frame of ``snapshot`` (default: now): int32 (H, W, 2) = (object id,
-        object type), -1 where nothing is drawn."""
+    def segment(self, snapshot: RenderSnapshot | None = None, hidden_groups: tuple[int, ...] = ()) -> Frame:
+        """Segmentation frame of ``snapshot`` (default: now) without the geoms of
+        ``hidden_groups``: int32 (H, W, 2) = (object id, object type), -1 where nothing is drawn."""
         snap = snapshot if snapshot is not None else self._snapshot()
-        return self._worker.submit(snap, segmentation=True).result()
+        return self._worker.submit(snap, segmentation=True, hidden_groups=hidden_groups).result()
 
 
 def to_grey(rgb: np.ndarray) -> np.ndarray:

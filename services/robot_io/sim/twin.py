@@ -75,6 +75,24 @@ class SceneLabels:
     tip_box_px: tuple[float, float, float, float] | None
     """(u0, v0, u1, v1) bounds of the visible tip end (last ``tip_end_length_m`` of the tube),
     in the pixel-centre convention (a single pixel i spans i - 0.5 .. i + 0.5); None if hidden."""
+    light_whole_mask: np.ndarray | None = None
+    """bool (H, W): the whole illuminated area, the part the arm and probe hide from the camera
+    included (a second segmentation render without them); None unless asked for."""
+
+
+def _on_sight_line(centre_m: np.ndarray, normal: np.ndarray, height_m: float, eye_m: np.ndarray) -> np.ndarray:
+    """Origin for a decal whose discs float ``height_m`` along ``normal`` so that they lie on the
+    line from ``eye_m`` to ``centre_m``: the origin moves within the decal's plane only."""
+    ray = np.asarray(eye_m, float) - centre_m
+    along = float(ray @ normal)
+    if along <= 1e-9:  # the camera is level with or below the decal plane: leave it
+        return centre_m
+    return centre_m + ray * (height_m / along) - normal * height_m
+
+
+def _geom_ids(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(object id, is-a-geom mask) of a segmentation image (H, W, 2)."""
+    return seg[..., 0], seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
 class MujocoTwin:
@@ -123,7 +141,7 @@ class MujocoTwin:
                                   msaa_samples=wc.msaa_samples, threaded=threaded),
         }
         self.cameras: dict[str, SimCamera] = {
-            "scene": SimCamera("scene", self._workers["scene"], self.snapshot),
+            "scene": SimCamera("scene", self._workers["scene"], self.scene_snapshot),
             "wrist": SimCamera("wrist", self._workers["wrist"], self.snapshot, grey=True),
         }
         self.reset()
@@ -451,8 +469,11 @@ class MujocoTwin:
         plane = spot.centre_m[2] - (n[0] * (px - spot.centre_m[0]) + n[1] * (py - spot.centre_m[1])) / n[2]
         return float(max(0.0, np.max(z - plane)))
 
-    def _decal_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(mocap pos, mocap quat, geom pos, geom size, geom rgba) of the decal now."""
+    def _decal_arrays(self, sight_from_m: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(mocap pos, mocap quat, geom pos, geom size, geom rgba) of the decal now; with
+        ``sight_from_m`` (a camera's world position) the decal slides in its plane so that its
+        lit discs lie on the line of sight from there to the spot's centre."""
         spot = self.light_spot()
         n_geoms = len(self._decal_geoms)
         size = np.tile([1e-4, _DECAL_HALF_THICKNESS_M, 0.0], (n_geoms, 1))
@@ -469,37 +490,53 @@ class MujocoTwin:
         pos[:, 2] = lift + _DECAL_LAYER_GAP_M * np.arange(n_geoms)
         size[:, 0] = np.maximum(layout.radii_m, 1e-5)
         mujoco.mju_quatZ2Vec(quat, spot.normal)
-        return spot.centre_m, quat, pos, size, layout.rgba.copy()
+        origin = spot.centre_m
+        if sight_from_m is not None:
+            origin = _on_sight_line(spot.centre_m, spot.normal, float(pos[layout.lit, 2].mean()), sight_from_m)
+        return origin, quat, pos, size, layout.rgba.copy()
 
     # ------------------------------------------------------------------ rendering and labels
 
-    def snapshot(self) -> RenderSnapshot:
-        """What the cameras would see now (tissue drawn at rest), for the render workers."""
+    def snapshot(self, sight_from_m: np.ndarray | None = None) -> RenderSnapshot:
+        """What the cameras would see now (tissue drawn at rest), for the render workers; with
+        ``sight_from_m`` the decal is placed for a camera there (:meth:`_decal_arrays`)."""
         qpos = self.data.qpos.copy()
         for qadr, _ in self._slide.values():
             qpos[qadr] = 0.0
         mocap_pos = self.data.mocap_pos.copy()
         mocap_quat = self.data.mocap_quat.copy()
-        centre, quat, gpos, gsize, grgba = self._decal_arrays()
+        centre, quat, gpos, gsize, grgba = self._decal_arrays(sight_from_m)
         mocap_pos[self._decal_mocap], mocap_quat[self._decal_mocap] = centre, quat
         layout = self.light_spot().layout
         lit = self._decal_geoms[layout.lit] if layout is not None else np.array([], dtype=int)
         return RenderSnapshot(self.time_ns(), qpos, mocap_pos, mocap_quat, self._decal_geoms.copy(),
                               gpos, gsize, grgba, lit, self._visual)
 
-    def scene_labels(self, snapshot: RenderSnapshot | None = None) -> SceneLabels:
-        """Light mask and tip box from one segmentation render of the scene camera."""
-        snap = snapshot if snapshot is not None else self.snapshot()
-        frame = self.cameras["scene"].segment(snap)
-        objid, objtype = frame.image[..., 0], frame.image[..., 1]
-        is_geom = objtype == int(mujoco.mjtObj.mjOBJ_GEOM)
+    def scene_snapshot(self) -> RenderSnapshot:
+        """The snapshot the scene camera renders: the decal on its line of sight when
+        ``light.scene_decal_on_sight_line`` (else :meth:`snapshot`)."""
+        if not self.cfg.light.scene_decal_on_sight_line:
+            return self.snapshot()
+        return self.snapshot(self.data.cam_xpos[self._scene_cam].copy())
+
+    def scene_labels(self, snapshot: RenderSnapshot | None = None, *, whole_spot: bool = False) -> SceneLabels:
+        """Light mask and tip box from one segmentation render of the scene camera; with
+        ``whole_spot`` also the light mask of a second render without the arm and probe."""
+        snap = snapshot if snapshot is not None else self.scene_snapshot()
+        camera = self.cameras["scene"]
+        frame = camera.segment(snap)
+        objid, is_geom = _geom_ids(frame.image)
         mask = is_geom & np.isin(objid, snap.lit_geom_ids)
         tip = is_geom & (objid == self._tip_end_geom)
         box = None
         if tip.any():
             vs, us = np.nonzero(tip)
             box = (float(us.min()) - 0.5, float(vs.min()) - 0.5, float(us.max()) + 0.5, float(vs.max()) + 0.5)
-        return SceneLabels(frame.stamp_ns, mask, box)
+        whole = None
+        if whole_spot:
+            objid_w, is_geom_w = _geom_ids(camera.segment(snap, hidden_groups=(mjcf.GROUP_ARM,)).image)
+            whole = is_geom_w & np.isin(objid_w, snap.lit_geom_ids)
+        return SceneLabels(frame.stamp_ns, mask, box, whole)
 
     def scene_light_mask(self) -> np.ndarray:
         """bool (H, W): the illuminated area seen by the scene camera now."""

@@ -27,8 +27,8 @@ def test_mask_centre_is_the_centre_of_mass() -> None:
     assert np.isnan(u) and area == 0.0
 
 
-def _write_scene(root, n: int, seed: int = 0) -> list[np.ndarray]:
-    w = SceneWriter(root, "train")
+def _write_scene(root, n: int, seed: int = 0, light_label: str = "whole") -> list[np.ndarray]:
+    w = SceneWriter(root, "train", light_label=light_label)
     rng = np.random.default_rng(seed)
     masks = []
     for k in range(n):
@@ -89,3 +89,24 @@ def test_concatenated_wrist_sets_drop_spectra_unless_all_have_them() -> None:
     assert concat_wrist([ws(2, True), ws(3, False)]).spectra is None
     with pytest.raises(ConfigError):
         concat_wrist([])
+
+
+def test_light_label_kind_round_trips_and_older_sets_read_as_visible(tmp_path) -> None:
+    _write_scene(tmp_path / "w", 1)
+    _write_scene(tmp_path / "v", 1, light_label="visible")
+    assert load_scene(tmp_path / "w", "train").light_label == "whole"
+    assert load_scene(tmp_path / "v", "train").light_label == "visible"
+    old = tmp_path / "v" / "scene" / "train" / "labels.npz"  # a set written before the field
+    z = dict(np.load(old))
+    del z["light_label"]
+    np.savez_compressed(old, **z)
+    assert load_scene(tmp_path / "v", "train").light_label == "visible"
+    with pytest.raises(ConfigError, match="light_label"):
+        SceneWriter(tmp_path / "x", "train", light_label="amodal")
+
+
+def test_scene_sets_with_different_light_labels_are_not_mixed(tmp_path) -> None:
+    _write_scene(tmp_path / "w", 1)
+    _write_scene(tmp_path / "v", 1, light_label="visible")
+    with pytest.raises(ConfigError, match="different light labels"):
+        concat_scene([load_scene(tmp_path / "w", "train"), load_scene(tmp_path / "v", "train")])

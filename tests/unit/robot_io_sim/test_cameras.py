@@ -82,6 +82,37 @@ def test_light_mask_is_occluded_by_the_probe(twin: MujocoTwin) -> None:
     assert not mask[v0:v1, u0:u1].any() or mask[v0:v1, u0:u1].mean() < 0.2
 
 
+@pytest.mark.parametrize("height_mm", [0.0, -0.5, 3.0])
+def test_whole_light_mask_is_centred_where_the_light_meets_the_tissue(twin: MujocoTwin, height_mm: float) -> None:
+    # the stomach phantom is the bumpiest sample: its decal floats highest above the surface
+    for sample_id in ("stomach_phantom", "rump_steak"):
+        twin.place_tip(above(twin, sample_id, height_mm, dx_m=0.008, dy_m=-0.006))
+        truth = twin.truth()
+        labels = twin.scene_labels(whole_spot=True)
+        assert labels.light_whole_mask is not None
+        assert not (labels.light_mask & ~labels.light_whole_mask).any()  # the visible part is in it
+        assert labels.light_whole_mask.sum() > 1.2 * labels.light_mask.sum()  # the probe hides some
+        vs, us = np.nonzero(labels.light_whole_mask)
+        # perspective makes the near (lower) half of the projected spot larger: a few tenths of a px
+        np.testing.assert_allclose([us.mean(), vs.mean()], truth.light_px, atol=0.6)
+        vs, us = np.nonzero(labels.light_mask)
+        assert vs.mean() - truth.light_px[1] > 0.8  # the visible crescent lies below the probe
+
+
+def test_scene_decal_lies_on_the_scene_cameras_line_of_sight(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "stomach_phantom", 0.0, dx_m=0.008, dy_m=-0.006))
+    spot, snap = twin.light_spot(), twin.scene_snapshot()
+    origin = snap.mocap_pos[twin._decal_mocap]
+    height = float(np.mean(snap.decal_pos[np.isin(snap.decal_geom_ids, snap.lit_geom_ids), 2]))
+    disc_centre = origin + spot.normal * height
+    eye = twin.data.cam_xpos[twin.model.camera("scene").id]
+    ray = spot.centre_m - eye
+    off_ray = np.linalg.norm(np.cross(disc_centre - eye, ray)) / np.linalg.norm(ray)
+    assert height > 2e-4 and off_ray < 1e-9  # the decal floats, but on the sight line
+    assert abs(float((origin - spot.centre_m) @ spot.normal)) < 1e-9  # it slid within its plane
+    np.testing.assert_allclose(twin.snapshot().mocap_pos[twin._decal_mocap], spot.centre_m)  # wrist: as before
+
+
 def test_tip_box_hidden_when_pressed_deep(twin: MujocoTwin) -> None:
     twin.place_tip(above(twin, "lamb_liver", -12.0))
     assert twin.tip_box_px() is None  # the last 10 mm of the tube are inside the tissue

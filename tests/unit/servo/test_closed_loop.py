@@ -134,3 +134,4 @@ def test_a_tip_detector_biased_in_contact_still_settles_with_the_light_on_the_st
     light_true = p.camera.project(np.array([x, y, p.surface_z(x, y)]))
     assert np.linalg.norm(light_true - np.array(target.start_px)) <= 1.2
     assert tr.t_s[i] - tr.t_s[0] < 6.0
+

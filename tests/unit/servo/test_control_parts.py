@@ -119,6 +119,36 @@ def test_height_integral_runs_only_near_h_star_so_a_long_descent_does_not_wind_i
     assert v[2] == pytest.approx(-0.002 * 1.0 * 0.3, rel=1e-6)
 
 
+def _integrating_hc(reset_at_touch_down: bool = True) -> HeightCompensator:
+    return HeightCompensator(HeightPidConfig(kp_m_s_per_mm=0.0, ki_m_s2_per_mm=0.002, integrate_band_mm=2.0,
+                                             integral_limit_mm_s=5.0, max_speed_m_s=0.012,
+                                             reset_at_touch_down=reset_at_touch_down))
+
+
+def test_touch_down_drops_what_the_last_millimetres_of_the_descent_wound_up() -> None:
+    descent = np.linspace(2.0, 0.05, 20)  # the last 2 mm at ~3 mm/s: inside the band, integrating
+    hc, plain = _integrating_hc(), _integrating_hc(reset_at_touch_down=False)
+    for h in descent:
+        v = hc.action(float(h), 0.0, 0.03)
+        plain.action(float(h), 0.0, 0.03)
+    assert v[2] < -0.001 and not hc.touched_down  # wound up, pushing down
+    assert hc.action(0.0, 0.0, 0.03)[2] == 0.0 and hc.touched_down  # touch-down: dropped
+    assert plain.action(0.0, 0.0, 0.03)[2] == pytest.approx(v[2])  # (without: it keeps pressing)
+    for _ in range(10):  # later crossings keep the integral: it holds the contact against a push
+        hc.action(0.5, 0.0, 0.03)
+    held = hc.action(0.5, 0.0, 0.03)[2]
+    assert held < 0 and hc.action(-0.1, 0.0, 0.03)[2] < 0
+    hc.reset()
+    assert not hc.touched_down and hc.action(0.0, 0.0, 0.03)[2] == 0.0
+
+
+def test_hover_above_h_star_still_builds_the_integral_that_brings_the_probe_down() -> None:
+    hc = _integrating_hc()
+    for _ in range(34):  # ~1 s hovering 0.9 mm above h* (an upward push balancing the P term)
+        v = hc.action(0.9, 0.0, 0.03)
+    assert v[2] == pytest.approx(-0.002 * 0.9 * 34 * 0.03, rel=1e-6)
+
+
 def test_mix_and_limits() -> None:
     a_vs, a_hc = np.array([0.01, 0.0, -0.01]), np.array([0.0, 0.0, 0.004])
     assert np.allclose(mix(a_vs, a_hc, 0.25), [0.0025, 0.0, -0.0025 + 0.003])

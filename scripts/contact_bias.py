@@ -1,0 +1,57 @@
+"""Per-sample error and bias (detected − label, u and v in px) of the tip and the light centre on
+the scene frames of a data set: the figure behind an approach that ends off the line start
+(servo cannot see a bias the two features share).
+
+Usage: ``python scripts/contact_bias.py data/perception_contact0 --split val --models models/perception``
+(the in-contact validation frames; prints JSON; ~20 s per 300 frames on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from services.perception.dataset import load_scene  # noqa: E402
+from services.perception.pipeline import Pipeline, load_networks  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data")
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--models", default="models/perception")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    pipe = Pipeline(load_networks(args.models))
+    scene = load_scene(args.data, args.split)
+    rows: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
+    for i in range(len(scene)):
+        res = pipe.scene(scene.image(i))
+        r = rows[str(scene.sample[i])]
+        if scene.tip_visible[i] and res.tip_px is not None:
+            r["tip"].append(np.asarray(res.tip_px) - scene.tip_px[i])
+        if scene.light_area_px[i] > 0 and res.light_px is not None:
+            r["light"].append(np.asarray(res.light_px) - scene.light_px[i])
+    out = {}
+    for sample, r in sorted(rows.items()):
+        out[sample] = {}
+        for feat, d in r.items():
+            a = np.asarray(d)
+            out[sample][feat] = {"n": len(a), "err_px_median": round(float(np.median(np.hypot(*a.T))), 3),
+                                 "bias_uv_px_median": np.median(a, axis=0).round(2).tolist()}
+    print(json.dumps({"data": args.data, "split": args.split, "models": args.models,
+                      "light_label": scene.light_label, "by_sample": out}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
