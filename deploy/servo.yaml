@@ -70,7 +70,7 @@ mixer:
   consistent_px: 1.5
 stages:
   approach_tol_px: 1.0
-  height_band_mm: 0.3
+  height_band_mm: 0.4
   dwell_s: 0.3
   settle_filter_s: 0.1
   approach_timeout_s: 30.0

@@ -155,7 +155,7 @@ class StageConfig:
     """
 
     approach_tol_px: float = 1.0
-    height_band_mm: float = 0.3
+    height_band_mm: float = 0.4
     dwell_s: float = 0.3
     settle_filter_s: float = 0.1  # low-pass (robot time) on the feature error for the settle check
     approach_timeout_s: float = 30.0

@@ -95,6 +95,12 @@ def _geom_ids(seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return seg[..., 0], seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
 
 
+def _lit_mask(seg: np.ndarray, lit_geom_ids: np.ndarray) -> np.ndarray:
+    """bool (H, W): where a segmentation image shows one of the lit decal geoms."""
+    objid, is_geom = _geom_ids(seg)
+    return is_geom & np.isin(objid, lit_geom_ids)
+
+
 class MujocoTwin:
     """The digital twin: arm, probe, light, two cameras and four tissue samples.
 
@@ -526,7 +532,7 @@ class MujocoTwin:
         camera = self.cameras["scene"]
         frame = camera.segment(snap)
         objid, is_geom = _geom_ids(frame.image)
-        mask = is_geom & np.isin(objid, snap.lit_geom_ids)
+        mask = _lit_mask(frame.image, snap.lit_geom_ids)
         tip = is_geom & (objid == self._tip_end_geom)
         box = None
         if tip.any():
@@ -534,8 +540,7 @@ class MujocoTwin:
             box = (float(us.min()) - 0.5, float(vs.min()) - 0.5, float(us.max()) + 0.5, float(vs.max()) + 0.5)
         whole = None
         if whole_spot:
-            objid_w, is_geom_w = _geom_ids(camera.segment(snap, hidden_groups=(mjcf.GROUP_ARM,)).image)
-            whole = is_geom_w & np.isin(objid_w, snap.lit_geom_ids)
+            whole = _lit_mask(camera.segment(snap, hidden_groups=(mjcf.GROUP_ARM,)).image, snap.lit_geom_ids)
         return SceneLabels(frame.stamp_ns, mask, box, whole)
 
     def scene_light_mask(self) -> np.ndarray:
