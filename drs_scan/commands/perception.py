@@ -609,7 +609,7 @@ class TwinDataGenerator:
     def _labels(self) -> tuple[np.ndarray, Any]:
         """(whole light mask, tip box) from the twin's segmentation renders."""
         lab = self.twin.scene_labels(whole_spot=True)
-        return lab.light_whole_mask, lab.tip_box_px
+        return lab.whole_light_mask(), lab.tip_box_px
 
     def scene_split(self, out: str, split: str, samples: list[str], n: int) -> int:
         """Render ``n`` scene frames of ``samples`` into ``out/scene/<split>`` (training splits:

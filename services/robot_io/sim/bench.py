@@ -107,7 +107,7 @@ def decal_fit(twin: MujocoTwin, per_sample: int = 12) -> dict[str, float]:
             if h in (0.0, 40.0):
                 labels = twin.scene_labels(snap, whole_spot=True)
                 u, v = twin.truth().light_px
-                for m, mask in (("", labels.light_mask), ("whole_", labels.light_whole_mask)):
+                for m, mask in (("", labels.light_mask), ("whole_", labels.whole_light_mask())):
                     vs, us = np.nonzero(mask)
                     offsets[(m, h)].append(float(np.hypot(us.mean() - u, vs.mean() - v)))
     out = {"lift_median_mm": round(float(np.median(lifts)), 2), "lift_max_mm": round(max(lifts), 2)}

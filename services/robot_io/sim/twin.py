@@ -79,6 +79,13 @@ class SceneLabels:
     """bool (H, W): the whole illuminated area, the part the arm and probe hide from the camera
     included (a second segmentation render without them); None unless asked for."""
 
+    def whole_light_mask(self) -> np.ndarray:
+        """:attr:`light_whole_mask`; raises ``SimulationError`` if the labels were rendered
+        without ``whole_spot``."""
+        if self.light_whole_mask is None:
+            raise SimulationError("scene labels rendered without whole_spot=True")
+        return self.light_whole_mask
+
 
 def _on_sight_line(centre_m: np.ndarray, normal: np.ndarray, height_m: float, eye_m: np.ndarray) -> np.ndarray:
     """Origin for a decal whose discs float ``height_m`` along ``normal`` so that they lie on the

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from common.errors import SimulationError
 from services.robot_io.sim import MujocoTwin
 
 from .conftest import above
@@ -89,14 +90,20 @@ def test_whole_light_mask_is_centred_where_the_light_meets_the_tissue(twin: Mujo
         twin.place_tip(above(twin, sample_id, height_mm, dx_m=0.008, dy_m=-0.006))
         truth = twin.truth()
         labels = twin.scene_labels(whole_spot=True)
-        assert labels.light_whole_mask is not None
-        assert not (labels.light_mask & ~labels.light_whole_mask).any()  # the visible part is in it
-        assert labels.light_whole_mask.sum() > 1.2 * labels.light_mask.sum()  # the probe hides some
-        vs, us = np.nonzero(labels.light_whole_mask)
+        whole = labels.whole_light_mask()
+        assert not (labels.light_mask & ~whole).any()  # the visible part is in it
+        assert whole.sum() > 1.2 * labels.light_mask.sum()  # the probe hides some
+        vs, us = np.nonzero(whole)
         # perspective makes the near (lower) half of the projected spot larger: a few tenths of a px
         np.testing.assert_allclose([us.mean(), vs.mean()], truth.light_px, atol=0.6)
         vs, us = np.nonzero(labels.light_mask)
         assert vs.mean() - truth.light_px[1] > 0.8  # the visible crescent lies below the probe
+
+
+def test_whole_light_mask_is_only_there_when_asked_for(twin: MujocoTwin) -> None:
+    twin.place_tip(above(twin, "rump_steak", 5.0))
+    with pytest.raises(SimulationError, match="whole_spot"):
+        twin.scene_labels().whole_light_mask()
 
 
 def test_scene_decal_lies_on_the_scene_cameras_line_of_sight(twin: MujocoTwin) -> None:
