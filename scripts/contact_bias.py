@@ -20,6 +20,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.perception.dataset import load_scene  # noqa: E402
+from services.perception.evaluation import frame_errors  # noqa: E402
 from services.perception.pipeline import Pipeline, load_networks  # noqa: E402
 
 
@@ -35,12 +36,10 @@ def main() -> int:
     scene = load_scene(args.data, args.split)
     rows: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
     for i in range(len(scene)):
-        res = pipe.scene(scene.image(i))
-        r = rows[str(scene.sample[i])]
-        if scene.tip_visible[i] and res.tip_px is not None:
-            r["tip"].append(np.asarray(res.tip_px) - scene.tip_px[i])
-        if scene.light_area_px[i] > 0 and res.light_px is not None:
-            r["light"].append(np.asarray(res.light_px) - scene.light_px[i])
+        f, r = frame_errors(pipe, scene, i), rows[str(scene.sample[i])]
+        for feat, delta in (("tip", f.tip_delta_px), ("light", f.light_delta_px)):
+            if delta is not None:
+                r[feat].append(delta)
     out = {}
     for sample, r in sorted(rows.items()):
         out[sample] = {}

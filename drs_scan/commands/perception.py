@@ -506,6 +506,9 @@ class TwinDataGenerator:
     calibrated DRS spectrum at that height.
     """
 
+    LIGHT_LABEL = "whole"
+    """What the scene sets' light masks cover (``services.perception.dataset.LIGHT_LABELS``)."""
+
     def __init__(
         self,
         seed: int,
@@ -544,7 +547,7 @@ class TwinDataGenerator:
             "layout_shift": self.layout_shift,
             "glow_range": list(self.glow_range) if self.glow_range is not None else None,
             "scene_height_range_mm": list(self.scene_height_range_mm) if self.scene_height_range_mm else None,
-            "light_label": "whole",
+            "light_label": self.LIGHT_LABEL,
             "scene_decal_on_sight_line": self.twin.cfg.light.scene_decal_on_sight_line,
         }
 
@@ -618,7 +621,7 @@ class TwinDataGenerator:
 
         from services.perception.dataset import SceneWriter
 
-        writer = SceneWriter(out, split, light_label="whole")
+        writer = SceneWriter(out, split, light_label=self.LIGHT_LABEL)
         shape = (480, 640)
         for i in tqdm(range(n), desc=f"scene {split}"):
             self._randomize(split)

@@ -18,6 +18,7 @@ spectra recorded with the same frames.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import checkpoint
-from .dataset import load_scene, load_wrist, read_meta
+from .dataset import SceneSet, load_scene, load_wrist, read_meta
 from .pipeline import Pipeline
 from .spectral import SpectralBaseline
 from .training import dice_jaccard, height_metrics
@@ -43,6 +44,35 @@ def _stats(prefix: str, err: np.ndarray) -> dict[str, float]:
     }
 
 
+@dataclass
+class FrameErrors:
+    """One scene frame through the pipeline against its labels: signed errors (detected − label,
+    u and v px; None when nothing is labelled or nothing was detected), misses, mask overlap."""
+
+    tip_delta_px: np.ndarray | None
+    light_delta_px: np.ndarray | None
+    tip_missed: bool
+    light_missed: bool
+    dice: float
+    jaccard: float
+
+
+def frame_errors(pipe: Pipeline, scene: SceneSet, i: int) -> FrameErrors:
+    """Run frame ``i`` of ``scene`` through ``pipe`` (no filter, no hint) and compare it with its labels."""
+    rgb = scene.image(i)
+    res = pipe.scene(rgb)
+    tip = light = None
+    tip_missed = light_missed = False
+    if scene.tip_visible[i]:
+        tip_missed = res.tip_px is None
+        tip = None if tip_missed else np.asarray(res.tip_px) - scene.tip_px[i]
+    if scene.light_area_px[i] > 0:
+        light_missed = res.light_px is None
+        light = None if light_missed else np.asarray(res.light_px) - scene.light_px[i]
+    d, j = dice_jaccard(res.full_mask(*rgb.shape[:2]), scene.masks[i])
+    return FrameErrors(tip, light, tip_missed, light_missed, d, j)
+
+
 def evaluate_scene(
     pipe: Pipeline, data_dir: str | Path, split: str, samples: list[str] | None, limit: int = 0
 ) -> dict[str, Any]:
@@ -51,31 +81,17 @@ def evaluate_scene(
     idx = scene.select(samples)
     if limit:
         idx = idx[:limit]
-    tip_err, light_err, dices, jacs, misses, light_misses = [], [], [], [], 0, 0
-    for i in tqdm(idx, desc=f"eval scene {split}", leave=False):
-        rgb = scene.image(int(i))
-        res = pipe.scene(rgb)
-        if scene.tip_visible[i]:
-            if res.tip_px is None:
-                misses += 1
-            else:
-                tip_err.append(float(np.hypot(*(np.asarray(res.tip_px) - scene.tip_px[i]))))
-        d, j = dice_jaccard(res.full_mask(*rgb.shape[:2]), scene.masks[i])
-        dices.append(d)
-        jacs.append(j)
-        if scene.light_area_px[i] > 0:
-            if res.light_px is None:
-                light_misses += 1
-            else:
-                light_err.append(float(np.hypot(*(np.asarray(res.light_px) - scene.light_px[i]))))
+    frames = [frame_errors(pipe, scene, int(i)) for i in tqdm(idx, desc=f"eval scene {split}", leave=False)]
+    tip_err = [float(np.hypot(*f.tip_delta_px)) for f in frames if f.tip_delta_px is not None]
+    light_err = [float(np.hypot(*f.light_delta_px)) for f in frames if f.light_delta_px is not None]
     return {
         "scene_frames": int(len(idx)),
-        "tip_misses": misses,
-        "light_misses": light_misses,
+        "tip_misses": sum(f.tip_missed for f in frames),
+        "light_misses": sum(f.light_missed for f in frames),
         **_stats("tip_err_px", np.asarray(tip_err)),
         **_stats("light_centre_err_px", np.asarray(light_err)),
-        "light_dice": float(np.mean(dices)) if dices else float("nan"),
-        "light_jaccard": float(np.mean(jacs)) if jacs else float("nan"),
+        "light_dice": float(np.mean([f.dice for f in frames])) if frames else float("nan"),
+        "light_jaccard": float(np.mean([f.jaccard for f in frames])) if frames else float("nan"),
     }
 
 
