@@ -67,6 +67,8 @@ class RobotState:
     ext_force_n: float = 0.0
     last_cmd_seq: int = -1
     sample_id: str = ""
+    handheld_phase: str = ""
+    """The hand-held run's phase in ``mode == "handheld"`` (``lead_in``, ``scan``, ``lift``), else ""."""
 
 
 @dataclass

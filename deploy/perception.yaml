@@ -29,3 +29,7 @@ kalman:
   reinit_after: 5           # rejections in a row that restart a track at the new measurement
                             # (a detector glitch of a few frames is ignored)
   max_extrapolation_s: 0.15 # predictions hold beyond this past the last accepted measurement
+contact_fusion:             # near the contact plane the tip is where the light spot's centre is
+  enabled: true
+  light_weight: 0.9         # weight of the light at h = 0 (about sigma_tip^2 / (sigma_tip^2 + sigma_light^2))
+  band_mm: 1.0              # the weight falls to 0 at |h| = band_mm

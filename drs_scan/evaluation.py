@@ -32,7 +32,7 @@ from services.spectro.analysis import AnalysisError, compare
 
 from . import launch
 from .client import ClientError, SystemClient
-from .trials import TrialConfig, TrialRecord, plan_trials, run_trials, summary
+from .trials import SweepConfig, TrialConfig, TrialRecord, plan_sweeps, run_trials, summary
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +76,8 @@ class EvalConfig:
     """Zenoh listen port per service (empty: free ports, new for each configuration: the last
     configuration's ports may still be held while its processes exit)."""
     trial: TrialConfig = field(default_factory=TrialConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    """The hand-held passes of the manual baseline."""
 
     def trials_for(self, sample: str) -> int:
         return self.trials or SEED_TRIALS.get(sample, 10)
@@ -131,19 +133,19 @@ class System:
 
 
 def manual_passes(client: SystemClient, sample: str, cfg: EvalConfig) -> None:
-    """The hand-held baseline: ``manual_passes`` operator passes along lines on the sample."""
+    """The hand-held baseline: ``manual_passes`` operator passes, each a sweep over the region of
+    the trials' lines (:func:`~drs_scan.trials.plan_sweeps`), following the surface."""
     centre = client.robot("sample", id=sample)["tip_pos_m"][:2]
-    tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": cfg.manual_passes, "seed": cfg.seed + 1000})
-    for plan in plan_trials(sample, centre, tcfg):
-        client.robot("place", x_m=plan.start_xy_m[0], y_m=plan.start_xy_m[1], height_mm=10.0)
-        run = client.robot("handheld", start=list(plan.start_xy_m), end=list(plan.end_xy_m),
-                           seed=cfg.seed + plan.index)
+    for i, path in enumerate(plan_sweeps((centre[0], centre[1]), cfg.manual_passes, cfg.sweep)):
+        client.robot("place", x_m=path[0][0], y_m=path[0][1], height_mm=10.0)
+        run = client.robot("handheld", path=[list(q) for q in path], seed=cfg.seed + 1000 + i)
         deadline = time.monotonic() + 60 + 20 * float(run["duration_s"]) / max(cfg.real_time_factor or 0.2, 0.05)
         while client.robot("status")["handheld"].get("active"):
             if time.monotonic() > deadline:
                 raise ClientError(f"hand-held pass on {sample} did not finish")
             time.sleep(0.5)
-        log.info("manual pass %d on %s done (%.1f s of robot time)", plan.index, sample, run["duration_s"])
+        log.info("manual pass %d on %s done (%.1f s of robot time, %.1f s scanning)", i, sample,
+                 run["duration_s"], run["scan_s"])
 
 
 def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, Any]:

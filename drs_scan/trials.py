@@ -189,6 +189,43 @@ def _rng(seed: int, sample_id: str) -> np.random.Generator:
     return np.random.default_rng([int(seed), zlib.crc32(sample_id.encode())])
 
 
+@dataclass
+class SweepConfig:
+    """The hand-held baseline's passes: each one covers the region where the trials' lines lie in
+    a boustrophedon sweep, as the seed's operator "covered the selected region in approximately
+    30 s" (rows of 2 ``region_half_mm``, about 150 mm of path at the operator's 5 mm/s)."""
+
+    region_half_mm: float = 20.0
+    """Half the edge of the swept square, centred on the sample (the trials' lines lie within
+    ``sample_half_size_mm - line_margin_mm`` = 25 mm of the centre, mostly nearer)."""
+    rows: int = 3
+    """Rows per pass. Successive passes alternate the row direction (x, y) and shift the rows
+    by a fraction of their spacing, so that the passes together cover the region evenly."""
+
+
+def plan_sweeps(centre_xy_m: tuple[float, float], passes: int, cfg: SweepConfig) -> list[list[tuple[float, float]]]:
+    """The waypoints (world x, y in m) of each hand-held pass: ``cfg.rows`` rows across the square
+    of half edge ``cfg.region_half_mm`` around ``centre_xy_m``, joined at alternate ends. Pass
+    ``i`` runs its rows along x for even ``i``, along y for odd ``i``, at offsets
+    ``(k + (i + 0.5) / passes) * spacing`` from the square's edge (``spacing = 2 half / rows``)."""
+    if cfg.rows < 1 or cfg.region_half_mm <= 0:
+        raise ValueError(f"a sweep needs rows >= 1 and region_half_mm > 0, got {cfg.rows}, {cfg.region_half_mm}")
+    half = cfg.region_half_mm / 1000.0
+    spacing = 2.0 * half / cfg.rows
+    out = []
+    for i in range(passes):
+        frac = (i + 0.5) / passes
+        pts: list[tuple[float, float]] = []
+        for k in range(cfg.rows):
+            across = -half + (k + frac) * spacing
+            ends = (-half, half) if k % 2 == 0 else (half, -half)
+            for along in ends:
+                a, b = (along, across) if i % 2 == 0 else (across, along)
+                pts.append((centre_xy_m[0] + a, centre_xy_m[1] + b))
+        out.append(pts)
+    return out
+
+
 def plan_trials(sample_id: str, centre_xy_m: Iterable[float], cfg: TrialConfig) -> list[TrialPlan]:
     """``cfg.trials`` random lines and start poses on the sample centred at ``centre_xy_m``
     (deterministic for ``(cfg.seed, sample_id)``)."""

@@ -114,6 +114,25 @@ class KalmanConfig:
 
 
 @dataclass
+class ContactFusionConfig:
+    """In contact the tip and the light spot's centre are one point of the surface (the probe
+    stands on it, pointing down), so the tip's measurement there is fused with the light's,
+    which the networks place better (held-out centre error 0.26 px against the tip's 0.44 /
+    0.97 px, docs/perception.md; the tip detector's error also depends on the relief around the
+    tip on the stomach phantom). The tip measurement becomes ``(1 - w) tip + w light`` with
+    ``w = light_weight * max(0, 1 - |h| / band_mm)``, ``h`` the filtered contact height at the
+    frame's stamp (mm, 0 at the standard contact plane): full weight at the contact plane, none
+    from ``band_mm`` above it (where the spot lies below the tip and apart from it in the image).
+    """
+
+    enabled: bool = True
+    light_weight: float = 0.9
+    """Weight of the light at the contact plane: about ``σ_tip² / (σ_tip² + σ_light²)`` with the
+    held-out errors above (0.93)."""
+    band_mm: float = 1.0
+
+
+@dataclass
 class PerceptionConfig:
     """The perception service (``deploy/perception.yaml``)."""
 
@@ -136,4 +155,5 @@ class PerceptionConfig:
     scene_width: int = 640
     scene_height: int = 480
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
+    contact_fusion: ContactFusionConfig = field(default_factory=ContactFusionConfig)
     stats_period_s: float = 10.0

@@ -12,6 +12,9 @@ Threads (callbacks only fill capacity-1 inboxes, latest frame wins):
 Outputs never go back in time: a measurement older than an output already published updates the
 filters silently. A feature with no accepted detection for ``lost_timeout_s`` of robot time is
 published invalid with its last estimate. Malformed images are logged and counted.
+
+Near the contact plane the tip's measurement is fused with the light centre's before it enters
+its filter (``contact_fusion``): in contact both are the same point of the surface.
 """
 
 from __future__ import annotations
@@ -313,7 +316,8 @@ class PerceptionService:
         result: SceneResult = self.estimator.scene(frame.pixels, hint_px)  # type: ignore[arg-type]
         self.counts["scene_processed"] += 1
         with self._state:
-            tip_ok = result.tip_px is not None and self.tip.update(frame.stamp_ns, result.tip_px)
+            tip_px = self._fused_tip(frame.stamp_ns, result)
+            tip_ok = tip_px is not None and self.tip.update(frame.stamp_ns, tip_px)
             light_ok = result.light_px is not None and self.light.update(frame.stamp_ns, result.light_px)
             self._tip_conf = result.tip_conf
             if light_ok:
@@ -321,6 +325,23 @@ class PerceptionService:
         self.counts["tip_detections"] += tip_ok
         self.counts["light_detections"] += light_ok
         self._publish("scene", frame.stamp_ns, predicted=not (tip_ok or light_ok))
+
+    def _fused_tip(self, stamp_ns: int, result: SceneResult) -> tuple[float, float] | None:
+        """The tip measurement, fused with the light centre near the contact plane
+        (:class:`~.config.ContactFusionConfig`); call with ``_state`` held."""
+        fc = self.cfg.contact_fusion
+        if result.tip_px is None or result.light_px is None or not fc.enabled:
+            return result.tip_px
+        h = self.height.estimate(stamp_ns)
+        if h is None or not h.valid:
+            return result.tip_px
+        w = fc.light_weight * max(0.0, 1.0 - abs(float(h.pos[0])) / fc.band_mm)
+        if w <= 0.0:
+            return result.tip_px
+        self.counts["tip_fused"] += 1
+        tip, light = np.asarray(result.tip_px, float), np.asarray(result.light_px, float)
+        u, v = (1.0 - w) * tip + w * light
+        return float(u), float(v)
 
     def _process_wrist(self, frame: Frame) -> None:
         h = self.estimator.wrist(frame.pixels)

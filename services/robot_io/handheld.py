@@ -1,4 +1,4 @@
-"""Hand-held mode: the probe moved along a line by a model of a human operator.
+"""Hand-held mode: the probe moved along a line or a path by a model of a human operator.
 
 The seed paper compares robotic scans with manual ones (a clinician holding the probe). This
 module replaces the clinician by a stochastic model so the manual baseline can be produced in the
@@ -7,9 +7,10 @@ metres, sampled at ``sample_rate_hz``):
 
 1. ``lead_in``: from the current tip position up to ``lead_in_height_mm`` above the line start,
    then down into contact (minimum-jerk segments at about ``lead_in_speed_mm_s``);
-2. ``scan``: along the line at a speed that wanders between ``speed_min_mm_s`` and
-   ``speed_max_mm_s``, with slow lateral drift, a contact height wandering around the contact
-   plane and occasional lifts or presses of 1-2 mm;
+2. ``scan``: along the line, or through the waypoints of a path (a sweep over a region, as the
+   seed's operator covered it; corners rounded over ``corner_radius_mm``), at a speed that
+   wanders between ``speed_min_mm_s`` and ``speed_max_mm_s``, with slow lateral drift, a contact
+   height wandering around the contact plane and occasional lifts or presses of 1-2 mm;
 3. ``lift``: straight up by ``lift_off_mm``; then ``done``.
 
 Physiological tremor (8-12 Hz, 0.1-0.3 mm, frequency and amplitude varying slowly) is added
@@ -91,6 +92,8 @@ class HandheldParams:
     """Lift at the end of the scan (assumption)."""
     ramp_s: float = 0.5
     """Time the hand takes to reach its scan speed (and to slow at the end) (assumption)."""
+    corner_radius_mm: float = 2.0
+    """The hand rounds the corners of a multi-segment path over this distance (assumption)."""
     sample_rate_hz: float = 1000.0
     """Sampling of the generated hand trajectory (not a human property)."""
     tracking_gain_1_s: float = 20.0
@@ -210,25 +213,79 @@ def _follow_surface(xy: np.ndarray, surface_z: Callable[[float, float], float], 
     return np.interp(np.arange(len(xy)), idx, z)
 
 
+class Polyline:
+    """A path through waypoints (K, 3) m, parametrised by arc length ``s`` (m), with its corners
+    rounded: a point is the mean of the raw path over ``s ± w``, ``w = min(corner_radius, s,
+    length - s)``, so straight stretches and both ends are exact and a corner becomes a fillet."""
+
+    QUADRATURE = np.linspace(-1.0, 1.0, 9)
+
+    def __init__(self, points_m: np.ndarray, corner_radius_m: float) -> None:
+        self.points = np.asarray(points_m, dtype=float)
+        seg = np.diff(self.points, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        if np.any(seg_len < 1e-3):
+            raise ValueError(f"hand-held path has a segment shorter than 1 mm ({seg_len.min() * 1000:.2f} mm)")
+        self.cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+        self.length = float(self.cum[-1])
+        self.dirs = seg / seg_len[:, None]
+        self.corner_radius_m = corner_radius_m
+
+    def _raw(self, s: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(s, self.cum, self.points[:, k]) for k in range(3)], axis=-1)
+
+    def _raw_dir(self, s: np.ndarray) -> np.ndarray:
+        i = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.dirs) - 1)
+        return self.dirs[i]
+
+    def _window_mean(self, fn: Callable[[np.ndarray], np.ndarray], s: np.ndarray) -> np.ndarray:
+        w = np.clip(np.minimum.reduce([np.full_like(s, self.corner_radius_m), s, self.length - s]), 0.0, None)
+        return np.mean([fn(np.clip(s + w * q, 0.0, self.length)) for q in self.QUADRATURE], axis=0)
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        """Points (N, 3) m at arc lengths ``s`` (N,)."""
+        return self._window_mean(self._raw, s)
+
+    def lateral(self, s: np.ndarray) -> np.ndarray:
+        """Unit horizontal vectors (N, 3) to the left of the (rounded) direction of travel."""
+        up = np.array([0.0, 0.0, 1.0])
+        lat = np.cross(up, self._window_mean(self._raw_dir, s))
+        norm = np.linalg.norm(lat, axis=1, keepdims=True)
+        fallback = np.array([0.0, 1.0, 0.0])  # a vertical segment: any horizontal direction
+        return np.where(norm > 1e-9, lat / np.maximum(norm, 1e-12), fallback)
+
+
 def make_trajectory(start_m: np.ndarray, end_m: np.ndarray, current_tip_m: np.ndarray,
                     params: HandheldParams, seed: int,
                     surface_z: Callable[[float, float], float] | None = None) -> HandheldTrajectory:
     """Generate the hand trajectory for a scan from ``start_m`` to ``end_m`` (world, m) starting at
-    ``current_tip_m``. Deterministic for ``seed``.
+    ``current_tip_m`` (:func:`make_path_trajectory` with two points)."""
+    return make_path_trajectory(np.stack([np.asarray(start_m, float).reshape(3), np.asarray(end_m, float).reshape(3)]),
+                                current_tip_m, params, seed, surface_z)
 
-    The contact plane is the straight line between the two points' z, or, with ``surface_z``
+
+def make_path_trajectory(points_m: np.ndarray, current_tip_m: np.ndarray, params: HandheldParams, seed: int,
+                         surface_z: Callable[[float, float], float] | None = None) -> HandheldTrajectory:
+    """Generate the hand trajectory for a scan along the waypoints ``points_m`` (K >= 2, 3) world
+    m (a line, or a sweep over a region), starting at ``current_tip_m``. Deterministic for ``seed``.
+
+    The contact plane is the straight path between the waypoints' z, or, with ``surface_z``
     (rest surface height below (x, y), m), the surface itself: the hand follows it by feel.
-    Raises ``ValueError`` for a line shorter than 1 mm or non-finite points.
+    Corners are rounded over ``corner_radius_mm``. Raises ``ValueError`` for fewer than two
+    points, a segment shorter than 1 mm or non-finite points.
     """
-    start, end, cur = (np.asarray(v, dtype=float).reshape(3) for v in (start_m, end_m, current_tip_m))
-    if not (np.all(np.isfinite(start)) and np.all(np.isfinite(end)) and np.all(np.isfinite(cur))):
+    pts = np.asarray(points_m, dtype=float)
+    cur = np.asarray(current_tip_m, dtype=float).reshape(3)
+    if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+        raise ValueError(f"hand-held path needs at least two 3-D points, got shape {pts.shape}")
+    if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(cur))):
         raise ValueError("hand-held line points must be finite")
-    line = end - start
-    length = float(np.linalg.norm(line))
-    if length < 1e-3:
-        raise ValueError(f"hand-held line is too short ({length * 1000:.2f} mm)")
-    rng = np.random.default_rng(seed)
+    if pts.shape[0] == 2 and np.linalg.norm(pts[1] - pts[0]) < 1e-3:
+        raise ValueError(f"hand-held line is too short ({np.linalg.norm(pts[1] - pts[0]) * 1000:.2f} mm)")
     p = params
+    path = Polyline(pts, p.corner_radius_mm / 1000.0)
+    start = pts[0]
+    rng = np.random.default_rng(seed)
     dt = 1.0 / p.sample_rate_hz
     up = np.array([0.0, 0.0, 1.0])
     # lead-in: up to the hover point above the start, then down into contact
@@ -240,20 +297,17 @@ def make_trajectory(start_m: np.ndarray, end_m: np.ndarray, current_tip_m: np.nd
         if np.linalg.norm(b - a) > 1e-6:
             lead.append(_min_jerk(a, b, lead_speed, dt))
     lead_pos = np.concatenate(lead)
-    # scan: progress along the line, lateral drift, height wander, excursions
-    s = _scan_progress(p, rng, length, dt)
-    u = line / length
-    lateral = np.cross(up, u)
-    lateral = lateral / np.linalg.norm(lateral) if np.linalg.norm(lateral) > 1e-9 else np.array([0.0, 1.0, 0.0])
+    # scan: progress along the path, lateral drift, height wander, excursions
+    s = _scan_progress(p, rng, path.length, dt)
     n = len(s)
     ramp = np.clip(np.arange(n) * dt / max(p.ramp_s, dt), 0.0, 1.0)  # wander grows in once in contact
     drift = ramp * _ou(rng, n, dt, p.drift_tau_s, p.drift_sd_mm / 1000.0)
     height = ramp * (p.contact_offset_mm / 1000.0 + _ou(rng, n, dt, p.height_tau_s, p.height_sd_mm / 1000.0)
                      + _excursions(p, rng, n, dt))
-    scan_pos = start + np.outer(s, u) + np.outer(drift, lateral) + np.outer(height, up)
+    base = path.at(s)
+    scan_pos = base + drift[:, None] * path.lateral(s) + np.outer(height, up)
     if surface_z is not None:  # contact plane = the surface under the hand, not the chord
-        chord_z = start[2] + s * u[2]
-        scan_pos[:, 2] += _follow_surface(scan_pos, surface_z, max(int(0.01 * p.sample_rate_hz), 1)) - chord_z
+        scan_pos[:, 2] += _follow_surface(scan_pos, surface_z, max(int(0.01 * p.sample_rate_hz), 1)) - base[:, 2]
     lift_pos = _min_jerk(scan_pos[-1], scan_pos[-1] + up * p.lift_off_mm / 1000.0, lead_speed, dt)
     pos = np.concatenate([lead_pos, scan_pos, lift_pos])
     phase = np.array([LEAD_IN] * len(lead_pos) + [SCAN] * n + [LIFT] * len(lift_pos))

@@ -42,13 +42,14 @@ from .arm import Arm, Camera
 from .backends import make_backend
 from .config import CameraConfig, RobotIoConfig
 from .control import CartesianController, Resolution
-from .handheld import HandheldDriver, HandheldParams, make_trajectory
+from .handheld import HandheldDriver, HandheldParams, make_path_trajectory
 from .safety import SERVO, SafetyLayer, SafetyOutput
 
 log = logging.getLogger(__name__)
 
 COMMANDS = ("reset", "sample", "place", "seed", "handheld", "status", "clear")
 HANDHELD = "handheld"
+MAX_HANDHELD_WAYPOINTS = 200
 
 
 def limit_threads(n: int) -> None:
@@ -354,10 +355,12 @@ class RobotIoService:
         return np.array([p[0], p[1], z])
 
     def _cmd_handheld(self, args: dict[str, Any]) -> dict[str, Any]:
-        """handheld {start: [x, y(, z)], end: [...], seed?: int, params?: {...}} or {cancel: true}.
+        """handheld {start: [x, y(, z)], end: [...] | path: [[x, y(, z)], ...], seed?: int,
+        params?: {...}} or {cancel: true}.
 
-        Without z the hand follows the rest surface between the points; with z it follows the
-        straight line between them."""
+        ``path`` (two or more waypoints, all with or all without z) is a sweep through the
+        waypoints instead of one line. Without z the hand follows the rest surface between the
+        points; with z it follows the straight segments between them."""
         if args.get("cancel"):
             was = self.handheld is not None
             self._end_handheld("cancelled by request")
@@ -366,27 +369,42 @@ class RobotIoService:
             raise ValidationError("e-stop engaged")
         if self.safety.pstop is not None:
             raise ValidationError("protective stop latched: send clear first")
-        start_arg, end_arg = _point(args, "start"), _point(args, "end")
-        start, end = self._line_point(start_arg), self._line_point(end_arg)
-        follow = len(start_arg) == 2 and len(end_arg) == 2  # no z given: follow the surface
-        for p in (start, end):
-            self._check_in_workspace(p)
+        raw = self._handheld_waypoints(args)
+        follow = all(len(q) == 2 for q in raw)  # no z given: follow the surface
+        if not follow and any(len(q) == 2 for q in raw):
+            raise ValidationError("hand-held waypoints must all have z or all be [x, y]")
+        points = np.array([self._line_point(q) for q in raw])
+        for q in points:
+            self._check_in_workspace(q)
         seed = _integer(args, "seed", self.seed)
         overrides = args.get("params", {})
         if not isinstance(overrides, dict):
             raise ValidationError("params must be a mapping of HandheldParams fields")
         params = from_dict(HandheldParams, {**dataclasses.asdict(self.cfg.handheld), **overrides})
-        traj = make_trajectory(start, end, self.arm.tip_pose()[0], params, seed,
-                               surface_z=self._surface_fn() if follow else None)
+        traj = make_path_trajectory(points, self.arm.tip_pose()[0], params, seed,
+                                    surface_z=self._surface_fn() if follow else None)
         self._end_handheld("replaced by a new hand-held run")
         self.handheld = HandheldDriver(traj, params.tracking_gain_1_s)
         self.handheld_result = {}
         self._hh_seq = 0
         self.safety.set_owner(HANDHELD)
-        log.info("hand-held run: %s -> %s, seed %d, %.1f s", start.round(4).tolist(), end.round(4).tolist(),
-                 seed, traj.duration_s)
-        return {"duration_s": traj.duration_s, "seed": seed, "start_m": start.tolist(), "end_m": end.tolist(),
+        log.info("hand-held run: %d waypoints from %s to %s, seed %d, %.1f s", len(points),
+                 points[0].round(4).tolist(), points[-1].round(4).tolist(), seed, traj.duration_s)
+        return {"duration_s": traj.duration_s, "seed": seed, "start_m": points[0].tolist(),
+                "end_m": points[-1].tolist(), "waypoints": len(points),
                 "scan_s": float(np.count_nonzero(traj.phase == "scan") / params.sample_rate_hz)}
+
+    @staticmethod
+    def _handheld_waypoints(args: dict[str, Any]) -> list[list[float]]:
+        """The waypoints of a hand-held request: ``path`` or ``start`` and ``end``."""
+        if "path" not in args:
+            return [_point(args, "start"), _point(args, "end")]
+        if "start" in args or "end" in args:
+            raise ValidationError("give either path or start and end, not both")
+        path = args["path"]
+        if not isinstance(path, list | tuple) or len(path) < 2 or len(path) > MAX_HANDHELD_WAYPOINTS:
+            raise ValidationError(f"argument 'path' must be a list of 2 to {MAX_HANDHELD_WAYPOINTS} points")
+        return [_point({"path point": q}, "path point") for q in path]
 
     def _cmd_clear(self, args: dict[str, Any]) -> dict[str, Any]:
         """clear {}: explicitly clear a latched protective stop (not the e-stop)."""
@@ -458,7 +476,8 @@ class RobotIoService:
             dq_rad_s=self.arm.dq().tolist(), tip_pos_m=pos.tolist(), tip_quat_wxyz=kin.quat_wxyz(rot).tolist(),
             tip_vel_m_s=self.arm.tip_velocity().tolist(), cmd_vel_m_s=out.vel_m_s.tolist(), mode=out.mode,
             faults=faults, estop=self.safety.estop, ext_force_n=float(self.arm.external_force_n()),
-            last_cmd_seq=self.safety.last_accepted_seq, sample_id=self.sample_id)
+            last_cmd_seq=self.safety.last_accepted_seq, sample_id=self.sample_id,
+            handheld_phase=self.handheld.phase if self.handheld is not None else "")
         self.bus.publish(self.keys.robot_state, msg, QoS.DATA)
 
     def _publish_truth(self, now_ns: int) -> None:

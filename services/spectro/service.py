@@ -51,6 +51,11 @@ MAX_SURFACE_XY_M = 1.0
 
 #: Stage tag of spectra taken while robot_io reports the hand-held mode (manual scans).
 MANUAL_STAGE = "manual"
+#: Stage tag while the hand moves the probe to or away from the tissue (hand-held ``lead_in`` and
+#: ``lift``): the operator records only while scanning, so these are not manual-scan spectra.
+MANUAL_MOVE_STAGE = "manual_move"
+#: Hand-held phases that are not the operator's scan.
+HANDHELD_MOVE_PHASES = ("lead_in", "lift")
 #: Stage tag when no fresh servo status is known.
 UNKNOWN_STAGE = "unknown"
 
@@ -246,7 +251,7 @@ class SpectroService:
         fresh = ss is not None and abs(now_ns - ss.stamp_ns) <= self._stale_ns
         line_id = ss.line_id if fresh and ss is not None else ""
         if st is not None and st.mode == RobotMode.HANDHELD:
-            stage = MANUAL_STAGE
+            stage = MANUAL_MOVE_STAGE if st.handheld_phase in HANDHELD_MOVE_PHASES else MANUAL_STAGE
         elif fresh and ss is not None:
             stage = ss.stage
         else:

@@ -1,6 +1,6 @@
 """End to end: the product's evaluation path on the digital twin with every real service as a
 process (robot_io rendering both cameras, perception with the shipped weights, servo, spectro,
-the recorder) — one approach + scan trial per sample, one hand-held pass per sample, scored
+the recorder) — one approach + scan trial per sample, one (short) hand-held sweep per sample, scored
 with simulation truth, and the seed's tables written."""
 
 from __future__ import annotations
@@ -11,13 +11,14 @@ import pytest
 
 from drs_scan import launch
 from drs_scan.evaluation import SAMPLES, EvalConfig, run_campaign, write_outputs
+from drs_scan.trials import SweepConfig
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 
 
 def test_one_scan_per_sample_with_real_perception(tmp_path) -> None:
     cfg = EvalConfig(trials=1, manual_passes=1, ablation_trials=0, jacobian_trials=0, run_dir=str(tmp_path / "run"),
-                     ports=launch.free_ports())
+                     ports=launch.free_ports(), sweep=SweepConfig(region_half_mm=8.0, rows=2))  # a 10 s pass
     result = run_campaign(cfg)
     text = write_outputs(result, str(tmp_path / "eval.json"), str(tmp_path / "report"))
     saved = json.loads((tmp_path / "eval.json").read_text())

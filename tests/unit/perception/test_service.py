@@ -90,6 +90,29 @@ def test_features_carry_the_source_stamp_filtered_position_and_covariance(svc_bu
     assert [f.seq for f in feats] == list(range(10))
 
 
+@pytest.mark.parametrize("level, enabled, expected_v", [
+    (50, True, 240 + 0.9 * 5),  # h = 0: the light (5 px below the tip) gets its full weight
+    (55, True, 240 + 0.45 * 5),  # h = 0.5 mm: half of it
+    (65, True, 240.0),  # h = 1.5 mm: out of the band, the tip as detected
+    (50, False, 240.0),  # fusion switched off
+])
+def test_near_contact_the_tip_is_fused_with_the_light(level, enabled, expected_v) -> None:
+    cfg = PerceptionConfig()
+    cfg.contact_fusion.enabled = enabled
+    bus = FakeBus()
+    svc = bootstrap(cfg, bus=bus, models=FakeEstimator())
+    for k in range(10):
+        stamp = (k + 1) * 33 * MS
+        svc.handle_frame("wrist", Received(KEYS.camera_wrist, wrist_payload(stamp, level)))
+        svc.infer_once()
+        feed_scene(svc, stamp, 100, 240)
+        svc.infer_once()
+    last = outputs(bus, Features)[-1]
+    assert last.tip_valid and last.tip_px[1] == pytest.approx(expected_v, abs=0.05)
+    assert last.tip_px[0] == pytest.approx(100.0, abs=0.05) and last.light_px[1] == pytest.approx(245.0, abs=0.05)
+    assert svc.counts["tip_fused"] == (10 if expected_v != 240.0 else 0)
+
+
 def test_height_is_published_with_sigma_and_wrist_stamp(svc_bus) -> None:
     svc, bus = svc_bus
     for k in range(5):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from common.schemas import EStop, RobotMode
-from services.robot_io.handheld import LEAD_IN, LIFT, SCAN, HandheldParams, make_trajectory
+from services.robot_io.handheld import LEAD_IN, LIFT, SCAN, HandheldParams, make_path_trajectory, make_trajectory
 
 from .conftest import make_rig
 
@@ -123,3 +123,70 @@ def test_handheld_run_completes_and_returns_control_to_servo():
     rig.twist([0.005, 0.0, 0.0])
     rig.step(3)
     assert rig.state.mode == RobotMode.SERVO
+
+
+SWEEP = np.array([[0.55, -0.02, 0.10], [0.59, -0.02, 0.10], [0.59, 0.0, 0.10], [0.55, 0.0, 0.10]])
+
+
+def _distance_to_polyline(q: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Horizontal distance (m) of each row of ``q`` (N, 3) to the polyline ``pts``."""
+    best = np.full(len(q), np.inf)
+    for a, b in zip(pts[:-1, :2], pts[1:, :2], strict=True):
+        t = np.clip((q[:, :2] - a) @ (b - a) / np.dot(b - a, b - a), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(q[:, :2] - (a + t[:, None] * (b - a)), axis=1))
+    return best
+
+
+def test_a_path_is_swept_end_to_end_with_rounded_corners():
+    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=0.0)
+    traj = make_path_trajectory(SWEEP, CUR, p, 4)
+    scan = traj.phase == SCAN
+    hand = traj.pos_m[scan] - traj.tremor_m[scan]
+    np.testing.assert_allclose(hand[0], SWEEP[0], atol=1e-6)  # its first step
+    np.testing.assert_allclose(hand[-1], SWEEP[-1], atol=1e-9)
+    off = _distance_to_polyline(hand, SWEEP)
+    assert off.max() < p.corner_radius_mm / 1000.0  # a fillet cuts each corner by less than its radius
+    assert off.max() > 0.2e-3  # ...but it does cut them
+    for corner in SWEEP[1:-1]:  # the hand passes near every corner
+        assert np.linalg.norm(hand[:, :2] - corner[:2], axis=1).min() < p.corner_radius_mm / 1000.0
+    step = np.linalg.norm(np.diff(hand, axis=0), axis=1) * p.sample_rate_hz
+    assert step.max() <= p.speed_max_mm_s / 1000.0 + 1e-6  # no jump at a corner
+    length = 0.04 + 0.02 + 0.04
+    duration = scan.sum() / p.sample_rate_hz
+    assert length / 8e-3 <= duration <= length / 3e-3 + 2 * p.ramp_s
+
+
+def test_a_path_drifts_across_its_local_direction():
+    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=1.0)
+    traj = make_path_trajectory(SWEEP, CUR, p, 2)
+    scan = traj.phase == SCAN
+    hand = traj.pos_m[scan] - traj.tremor_m[scan]
+    off = _distance_to_polyline(hand, SWEEP)
+    assert 0.3e-3 < np.percentile(off, 90) < 4e-3  # drift of the order of its 1 mm sd, either side
+    np.testing.assert_allclose(hand[:, 2], 0.10, atol=1e-9)  # drift is horizontal
+
+
+def test_a_two_point_path_is_the_line():
+    a = make_trajectory(START, END, CUR, HandheldParams(), 9)
+    b = make_path_trajectory(np.stack([START, END]), CUR, HandheldParams(), 9)
+    np.testing.assert_array_equal(a.pos_m, b.pos_m)
+
+
+def test_rejects_degenerate_paths():
+    with pytest.raises(ValueError, match="at least two"):
+        make_path_trajectory(SWEEP[:1], CUR, HandheldParams(), 0)
+    with pytest.raises(ValueError, match="shorter than 1 mm"):
+        make_path_trajectory(np.stack([START, START + 1e-4, END]), CUR, HandheldParams(), 0)
+
+
+def test_robot_state_reports_the_hand_held_phase():
+    rig = make_rig()
+    rig.svc._cmd_handheld({"path": [[0.57, 0.0, 0.12], [0.57, 0.004, 0.12], [0.573, 0.004, 0.12]], "seed": 1,
+                           "params": {"lead_in_height_mm": 2.0, "lift_off_mm": 2.0}})
+    duration = rig.svc.handheld.traj.duration_s
+    rig.step(int((duration + 0.2) / rig.twin.control_period_s))
+    phases = [s.handheld_phase for s in rig.log]
+    seen = list(dict.fromkeys(phases))
+    assert seen[:3] == [LEAD_IN, SCAN, LIFT] or seen[1:4] == [LEAD_IN, SCAN, LIFT]
+    assert all(ph == "" for s, ph in zip(rig.log, phases, strict=True) if s.mode != RobotMode.HANDHELD)
+    assert rig.state.handheld_phase == "" and rig.svc.handheld_result["reason"] == "done"

@@ -107,6 +107,11 @@ def test_queries_answer_every_command(running):
     ("handheld", {"start": [0.6, 0.0], "end": [0.6, 0.0]}, "too short"),
     ("handheld", {"start": [0.6], "end": [0.6, 0.0]}, "must be [x, y] or [x, y, z]"),
     ("handheld", {"start": [0.6, 0.0], "end": [0.6, 0.03], "params": {"bogus": 1}}, "unknown field"),
+    ("handheld", {"path": [[0.6, 0.0]]}, "list of 2 to 200 points"),
+    ("handheld", {"path": [[0.6, 0.0], [0.6, 0.03, 0.1]]}, "all have z or all be [x, y]"),
+    ("handheld", {"path": [[0.6, 0.0], [0.6, 0.0005], [0.6, 0.03]]}, "segment shorter than 1 mm"),
+    ("handheld", {"path": [[0.6, 0.0], [0.6, 0.03]], "start": [0.6, 0.0]}, "either path or start and end"),
+    ("handheld", {"path": [[0.6, 0.0], [2.0, 0.03]]}, "outside the workspace box"),
 ])
 def test_bad_requests_get_a_clear_error(running, command, args, message):
     reply = ask(running, command, **args)

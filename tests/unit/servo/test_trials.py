@@ -15,11 +15,41 @@ from common.bus import FakeBus, FakeHub
 from common.keys import Keys
 from common.schemas import Features, Height, Reply, ServoStatus, SimTruth, Stage, Target
 from drs_scan.client import ClientError, SystemClient
-from drs_scan.trials import TrialConfig, build_series, plan_trials, run_trials, stage_at, summary
+from drs_scan.trials import (
+    SweepConfig,
+    TrialConfig,
+    build_series,
+    plan_sweeps,
+    plan_trials,
+    run_trials,
+    stage_at,
+    summary,
+)
 
 KEYS = Keys()
 CENTRE = (0.555, 0.045)
 MS = 1_000_000
+
+
+def test_sweeps_cover_the_region_in_alternating_rows() -> None:
+    cfg = SweepConfig(region_half_mm=20.0, rows=3)
+    sweeps = plan_sweeps(CENTRE, 5, cfg)
+    assert len(sweeps) == 5 and all(len(path) == 6 for path in sweeps)
+    pts = np.array([q for path in sweeps for q in path]) - CENTRE
+    assert np.abs(pts).max() <= 0.020 + 1e-12  # inside the swept square
+    for i, path in enumerate(sweeps):
+        xy = np.array(path) - CENTRE
+        along, across = (xy[:, 0], xy[:, 1]) if i % 2 == 0 else (xy[:, 1], xy[:, 0])
+        np.testing.assert_allclose(np.abs(along), 0.020)  # every row spans the square
+        np.testing.assert_allclose(across[0::2], across[1::2])  # rows straight along their axis
+        assert np.all(np.diff(across[0::2]) > 0)  # row after row
+        np.testing.assert_array_equal(np.sign(along[1::2] - along[0::2]), [1, -1, 1])  # a zig-zag
+        length_mm = np.linalg.norm(np.diff(xy, axis=0), axis=1).sum() * 1e3
+        assert 140 <= length_mm <= 150  # about 30 s at the operator's 5 mm/s
+    rows_x = sorted(np.round((np.array(sweeps[0] + sweeps[2] + sweeps[4]) - CENTRE)[:, 1] * 1e3, 3))
+    assert len(set(rows_x)) == 9  # passes shift their rows: together they fill the region
+    with pytest.raises(ValueError, match="rows >= 1"):
+        plan_sweeps(CENTRE, 1, SweepConfig(rows=0))
 
 
 def test_plans_are_deterministic_inside_the_sample_and_in_their_ranges() -> None:

@@ -14,14 +14,15 @@ from common.codec import decode
 from common.keys import Keys
 from common.schemas import Reply, Request, RobotMode, RobotState, ServoStatus, SimTruth, Spectrum
 from services.spectro.recording import read_spectra
-from services.spectro.service import MANUAL_STAGE, UNKNOWN_STAGE, bootstrap
+from services.spectro.service import MANUAL_MOVE_STAGE, MANUAL_STAGE, UNKNOWN_STAGE, bootstrap
 from tests.conftest import wait_for
 
 KEYS = Keys()
 
 
-def _state(t_ns: int, mode: str = RobotMode.SERVO, tip=(0.5, 0.0, 0.1)) -> RobotState:
-    return RobotState(t_ns, 0, [0.0] * 7, [0.0] * 7, list(tip), [0, 1, 0, 0], [0.0] * 3, [0.0] * 3, mode)
+def _state(t_ns: int, mode: str = RobotMode.SERVO, tip=(0.5, 0.0, 0.1), phase: str = "") -> RobotState:
+    return RobotState(t_ns, 0, [0.0] * 7, [0.0] * 7, list(tip), [0, 1, 0, 0], [0.0] * 3, [0.0] * 3, mode,
+                      handheld_phase=phase)
 
 
 def _truth(t_ns: int, sample: str = "lamb_liver", h: float = 0.0) -> SimTruth:
@@ -40,7 +41,7 @@ class Rig:
         self.svc.start()
 
     def feed(self, t0_s: float, t1_s: float, *, state_hz: float = 100.0, mode: str = RobotMode.SERVO,
-             stage: str | None = "scan", line: str = "L7", sample: str = "lamb_liver") -> None:
+             stage: str | None = "scan", line: str = "L7", sample: str = "lamb_liver", phase: str = "") -> None:
         """Publish robot state (and truth at a third of it, status at a tenth) over [t0, t1)."""
         n0, n1 = int(round(t0_s * state_hz)), int(round(t1_s * state_hz))
         for i in range(n0, n1):
@@ -49,7 +50,7 @@ class Rig:
                 self.peer.publish(KEYS.sim_truth, _truth(t_ns, sample))
             if stage is not None and i % 10 == 0:
                 self.peer.publish(KEYS.servo_status, ServoStatus(t_ns, i, stage, line))
-            self.peer.publish(KEYS.robot_state, _state(t_ns, mode))
+            self.peer.publish(KEYS.robot_state, _state(t_ns, mode, phase=phase))
             self.svc.poll_once(0.0)
 
     def calibrate(self) -> None:
@@ -117,6 +118,14 @@ def test_handheld_mode_is_tagged_manual_and_stale_status_unknown(rig):
     got = rig.received()
     assert got[0].stage == "approach"
     assert got[-1].stage == UNKNOWN_STAGE and got[-1].line_id == ""
+
+
+def test_only_the_hand_held_scan_phase_is_tagged_manual(rig):
+    rig.calibrate()
+    for t0, phase in enumerate(("lead_in", "scan", "lift")):
+        rig.feed(float(t0), t0 + 0.5, mode=RobotMode.HANDHELD, stage=None, phase=phase)
+    move, scan = [MANUAL_MOVE_STAGE] * 10, [MANUAL_STAGE] * 10
+    assert [s.stage for s in rig.received()] == move + scan + move
 
 
 def test_every_published_spectrum_was_already_in_the_file(spectro_cfg):
