@@ -316,9 +316,9 @@ class PerceptionService:
         result: SceneResult = self.estimator.scene(frame.pixels, hint_px)  # type: ignore[arg-type]
         self.counts["scene_processed"] += 1
         with self._state:
-            tip_px = self._fused_tip(frame.stamp_ns, result)
-            tip_ok = tip_px is not None and self.tip.update(frame.stamp_ns, tip_px)
             light_ok = result.light_px is not None and self.light.update(frame.stamp_ns, result.light_px)
+            tip_px = self._fused_tip(frame.stamp_ns, result) if light_ok else result.tip_px
+            tip_ok = tip_px is not None and self.tip.update(frame.stamp_ns, tip_px)
             self._tip_conf = result.tip_conf
             if light_ok:
                 self._light_area = result.light_area_px
@@ -328,7 +328,8 @@ class PerceptionService:
 
     def _fused_tip(self, stamp_ns: int, result: SceneResult) -> tuple[float, float] | None:
         """The tip measurement, fused with the light centre near the contact plane
-        (:class:`~.config.ContactFusionConfig`); call with ``_state`` held."""
+        (:class:`~.config.ContactFusionConfig`); call with ``_state`` held, and only with a light
+        measurement its track accepted (an outlier the light's gate rejected must not pull the tip)."""
         fc = self.cfg.contact_fusion
         if result.tip_px is None or result.light_px is None or not fc.enabled:
             return result.tip_px

@@ -113,6 +113,27 @@ def test_near_contact_the_tip_is_fused_with_the_light(level, enabled, expected_v
     assert svc.counts["tip_fused"] == (10 if expected_v != 240.0 else 0)
 
 
+def test_a_light_outlier_its_gate_rejects_does_not_pull_the_tip() -> None:
+    class JumpyLight(FakeEstimator):
+        def scene(self, rgb: np.ndarray, hint_light_px=None) -> SceneResult:
+            r = super().scene(rgb, hint_light_px)
+            if self.scenes == 10:  # one spurious light blob 200 px away
+                return SceneResult(r.tip_conf, r.tip_px, r.tip_box_px, (r.tip_px[0] + 200.0, r.tip_px[1]), 120.0)
+            return r
+
+    bus = FakeBus()
+    svc = bootstrap(PerceptionConfig(), bus=bus, models=JumpyLight())
+    for k in range(10):
+        stamp = (k + 1) * 33 * MS
+        svc.handle_frame("wrist", Received(KEYS.camera_wrist, wrist_payload(stamp, 50)))
+        svc.infer_once()
+        feed_scene(svc, stamp, 100, 240)
+        svc.infer_once()
+    last = outputs(bus, Features)[-1]
+    assert svc.light.rejected == 1 and svc.counts["tip_fused"] == 9
+    assert last.tip_px[0] == pytest.approx(100.0, abs=0.05)  # the tip as detected in that frame
+
+
 def test_height_is_published_with_sigma_and_wrist_stamp(svc_bus) -> None:
     svc, bus = svc_bus
     for k in range(5):
