@@ -35,6 +35,7 @@ import numpy as np
 
 from common.bus import Inbox
 from common.clock import NS_PER_S
+from common.errors import ConfigError
 from common.schemas import RobotState, ServoStatus, SimTruth, Stage, Target
 
 from .client import ClientError, SystemClient
@@ -202,14 +203,17 @@ class SweepConfig:
     """Rows per pass. Successive passes alternate the row direction (x, y) and shift the rows
     by a fraction of their spacing, so that the passes together cover the region evenly."""
 
+    def __post_init__(self) -> None:
+        if self.rows < 1 or not self.region_half_mm > 0:
+            raise ConfigError(f"sweep: rows must be >= 1 and region_half_mm > 0, "
+                              f"got {self.rows}, {self.region_half_mm}")
+
 
 def plan_sweeps(centre_xy_m: tuple[float, float], passes: int, cfg: SweepConfig) -> list[list[tuple[float, float]]]:
     """The waypoints (world x, y in m) of each hand-held pass: ``cfg.rows`` rows across the square
     of half edge ``cfg.region_half_mm`` around ``centre_xy_m``, joined at alternate ends. Pass
     ``i`` runs its rows along x for even ``i``, along y for odd ``i``, at offsets
     ``(k + (i + 0.5) / passes) * spacing`` from the square's edge (``spacing = 2 half / rows``)."""
-    if cfg.rows < 1 or cfg.region_half_mm <= 0:
-        raise ValueError(f"a sweep needs rows >= 1 and region_half_mm > 0, got {cfg.rows}, {cfg.region_half_mm}")
     half = cfg.region_half_mm / 1000.0
     spacing = 2.0 * half / cfg.rows
     out = []

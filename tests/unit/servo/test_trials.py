@@ -12,9 +12,12 @@ import pytest
 
 from common import codec
 from common.bus import FakeBus, FakeHub
+from common.config import apply_overrides, from_dict
+from common.errors import ConfigError
 from common.keys import Keys
 from common.schemas import Features, Height, Reply, ServoStatus, SimTruth, Stage, Target
 from drs_scan.client import ClientError, SystemClient
+from drs_scan.evaluation import EvalConfig
 from drs_scan.trials import (
     SweepConfig,
     TrialConfig,
@@ -48,8 +51,10 @@ def test_sweeps_cover_the_region_in_alternating_rows() -> None:
         assert 140 <= length_mm <= 150  # about 30 s at the operator's 5 mm/s
     rows_x = sorted(np.round((np.array(sweeps[0] + sweeps[2] + sweeps[4]) - CENTRE)[:, 1] * 1e3, 3))
     assert len(set(rows_x)) == 9  # passes shift their rows: together they fill the region
-    with pytest.raises(ValueError, match="rows >= 1"):
-        plan_sweeps(CENTRE, 1, SweepConfig(rows=0))
+    with pytest.raises(ConfigError, match="rows must be >= 1"):
+        SweepConfig(rows=0)
+    with pytest.raises(ConfigError, match="region_half_mm > 0"):
+        from_dict(EvalConfig, apply_overrides({}, ["sweep.region_half_mm=0"]))  # refused before any trial runs
 
 
 def test_plans_are_deterministic_inside_the_sample_and_in_their_ranges() -> None:
