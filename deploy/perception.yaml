@@ -14,6 +14,9 @@ tip_conf_threshold: 0.5     # tip detector objectness needed for a detection
 light_threshold: 0.5        # light UNet probability threshold
 light_min_area_px: 12.0     # smaller largest component: no light detection
 light_open_px: 3            # morphological opening kernel (px, elliptical)
+light_centre: image         # image: mask centroid in the image (seed); surface: centroid on the tissue plane
+scene_camera_path: models/jacobian/analytic.npz   # scene camera calibration for light_centre: surface
+surface_z_m: 0.07           # tissue surface height for light_centre: surface (world, m)
 scene_width: 640            # scene frames of any other size are rejected (counted)
 scene_height: 480
 stats_period_s: 10.0        # robot-time period of the stats log line

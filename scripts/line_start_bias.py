@@ -21,7 +21,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drs_scan.trials import TrialConfig, plan_trials  # noqa: E402
-from services.perception.pipeline import Pipeline, load_networks  # noqa: E402
+from services.perception.config import PerceptionConfig  # noqa: E402
+from services.perception.pipeline import Pipeline, load_networks, surface_of  # noqa: E402
 from services.robot_io.sim.twin import MujocoTwin  # noqa: E402
 
 
@@ -32,9 +33,12 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--heights-mm", type=float, nargs="+", default=[0.0, 0.3])
     ap.add_argument("--models", default="models/perception")
+    ap.add_argument("--light-centre", choices=["image", "surface"], default="image",
+                    help="perception's light_centre (surface: the centroid on the tissue plane)")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    pipe = Pipeline(load_networks(args.models))
+    surface = surface_of(PerceptionConfig(light_centre=args.light_centre))
+    pipe = Pipeline(load_networks(args.models), surface=surface)
     out: dict[str, dict[str, object]] = {}
     with MujocoTwin() as twin:
         for sample in args.samples:

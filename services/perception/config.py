@@ -152,6 +152,15 @@ class PerceptionConfig:
     light_threshold: float = 0.5
     light_min_area_px: float = 12.0
     light_open_px: int = 3
+    light_centre: str = "image"
+    """``image``: the centre of mass of the light's mask in the image (the seed's); ``surface``:
+    the image of the mask's centroid on the plane ``z = surface_z_m`` seen through the scene
+    camera's calibration ``scene_camera_path`` (:mod:`.surface`; removes the perspective offset
+    of the image centroid)."""
+    scene_camera_path: str = "models/jacobian/analytic.npz"
+    surface_z_m: float = 0.07
+    """Height of the tissue surface for ``light_centre: surface`` (world, m; the twin's samples
+    lie 0.068-0.075 m up)."""
     scene_width: int = 640
     scene_height: int = 480
     kalman: KalmanConfig = field(default_factory=KalmanConfig)

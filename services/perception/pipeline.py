@@ -28,6 +28,7 @@ from common.errors import ConfigError
 from . import checkpoint
 from .config import HeightSpec, LightSpec, PerceptionConfig, TipSpec
 from .nets.tip import decode
+from .surface import SurfacePlane
 
 log = logging.getLogger(__name__)
 
@@ -220,8 +221,11 @@ class Pipeline:
         light_threshold: float = 0.5,
         light_open_px: int = 3,
         light_min_area_px: float = 12.0,
+        surface: SurfacePlane | None = None,
     ) -> None:
         self.nets = nets
+        self.surface = surface
+        """With a plane, the light centre is the image of the mask's centroid on it (:mod:`.surface`)."""
         self.device = torch.device(device)
         self.tip_conf_threshold = tip_conf_threshold
         self.light_threshold = light_threshold
@@ -241,6 +245,7 @@ class Pipeline:
             light_threshold=cfg.light_threshold,
             light_open_px=cfg.light_open_px,
             light_min_area_px=cfg.light_min_area_px,
+            surface=surface_of(cfg),
         )
 
     @torch.inference_mode()
@@ -291,6 +296,8 @@ class Pipeline:
         centre, area, mask = largest_blob(prob, self.light_threshold, self.light_open_px, self.light_min_area_px)
         if centre is not None:
             centre = (centre[0] + x0, centre[1] + y0)
+            if self.surface is not None:
+                centre = self.surface.centroid_px(mask, (x0, y0))
         return centre, area, mask, (x0, y0)
 
     def light_crop_centre(
@@ -324,6 +331,15 @@ class Pipeline:
         spec = self.nets.height_spec
         y = float(self.nets.height(to_tensor(wrist_input(grey, spec), self.device))[0])
         return y * spec.scale_mm + spec.offset_mm
+
+
+def surface_of(cfg: PerceptionConfig) -> SurfacePlane | None:
+    """The plane of ``cfg.light_centre == "surface"``, else None (``"image"``)."""
+    if cfg.light_centre == "image":
+        return None
+    if cfg.light_centre != "surface":
+        raise ConfigError(f"light_centre must be 'image' or 'surface', got {cfg.light_centre!r}")
+    return SurfacePlane.load(cfg.scene_camera_path, cfg.surface_z_m)
 
 
 def wrist_input(grey: np.ndarray, spec: HeightSpec) -> np.ndarray:
