@@ -12,8 +12,9 @@ the truth contact height at each spectrum's stamp give:
   their mean fingerprint to the automatic mean;
 - ``spatial_only_deg``: the angle between the mean fingerprints of spectro's simulated
   spectrometer at the *same* steady depth (0.3 mm pressed in, no noise of contact) at every
-  third spectrum's recorded tip position, manual against automatic: the part of the difference
-  that where the two sets sampled the tissue explains.
+  third spectrum's point on the sample (the truth's ``surface_xy_m``, the point the simulated
+  spectrometer used), manual against automatic: the part of the difference that where the two
+  sets sampled the tissue explains.
 
 Usage: ``python scripts/manual_spectra_split.py runs/eval/main/recordings/session-*.mcap
 [--samples ...]`` (about a minute per sample on 2 cores).
@@ -36,41 +37,20 @@ from spectra_rmse_sensitivity import Probe  # noqa: E402
 
 from common.keys import Keys  # noqa: E402
 from drs_scan.session import load_session  # noqa: E402
-from services.robot_io.sim.config import TwinConfig  # noqa: E402
 from services.spectro.analysis import spectral_angle_deg  # noqa: E402
 from services.spectro.processing import fingerprint  # noqa: E402
-from services.spectro.scenarios import indentation_force_n  # noqa: E402
 
 HEIGHT_BINS_MM = ((-9.0, -0.5), (-0.5, -0.2), (-0.2, 0.05), (0.05, 0.5), (0.5, 9.0))
 MODEL_DEPTH_MM = 0.3
 
 
-def sample_centre_m(sample: str) -> tuple[float, float]:
-    """Centre (world x, y, m) of ``sample``'s block in the twin's default layout."""
-    tc = TwinConfig()
-    off = tc.samples[sample].offset_xy_m
-    return tc.platform_centre_m[0] + off[0], tc.platform_centre_m[1] + off[1]
-
-
-def model_mean_fingerprint(probe: Probe, sample: str, tips_m: np.ndarray) -> np.ndarray:
-    """Mean fingerprint of the simulated spectrometer at ``MODEL_DEPTH_MM`` at each tip position."""
-    cx, cy = sample_centre_m(sample)
-    rows = []
-    for x, y in tips_m[:, :2]:
-        probe.sim.set_contact(sample, -MODEL_DEPTH_MM, indentation_force_n(sample, -MODEL_DEPTH_MM),
-                              ((x - cx) * 1e3, (y - cy) * 1e3))
-        rows.append(np.ravel(probe.proc.process(probe.sim.read_counts(), probe.dark, probe.white).mu_drs))
-    return np.asarray(fingerprint(np.asarray(rows)).mean(axis=0))
-
-
-def split(spectra: list[dict[str, Any]], truth_t: np.ndarray, truth_h: np.ndarray, sample: str,
-          probe: Probe) -> dict[str, Any]:
+def split(spectra: list[dict[str, Any]], truth_t: np.ndarray, truth_h: np.ndarray, truth_xy_mm: np.ndarray,
+          sample: str, probe: Probe) -> dict[str, Any]:
     """The figures of one sample (see the module docstring)."""
     def stage(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = [m for m in spectra if m["sample_id"] == sample and m["stage"] == name]
         i = np.clip(np.searchsorted(truth_t, [m["stamp_ns"] for m in rows]), 0, len(truth_t) - 1)
-        return (np.asarray(fingerprint(np.array([m["mu_drs"] for m in rows]))), truth_h[i],
-                np.array([m["tip_pos_m"] for m in rows]))
+        return np.asarray(fingerprint(np.array([m["mu_drs"] for m in rows]))), truth_h[i], truth_xy_mm[i]
     fm, hm, tm = stage("manual")
     fa, ha, ta = stage("scan")
     mean_a = fa.mean(axis=0)
@@ -87,8 +67,8 @@ def split(spectra: list[dict[str, Any]], truth_t: np.ndarray, truth_h: np.ndarra
         "auto_h_mm_pct": np.round(np.percentile(ha, pct), 2).tolist(),
         "manual_out_of_contact": round(float(np.mean(hm > 0.05)), 3),
         "by_height": bins,
-        "spatial_only_deg": round(spectral_angle_deg(model_mean_fingerprint(probe, sample, tm[::3]),
-                                                     model_mean_fingerprint(probe, sample, ta[::3])), 3),
+        "spatial_only_deg": round(spectral_angle_deg(probe.mean_fingerprint_at(sample, tm[::3], MODEL_DEPTH_MM),
+                                                     probe.mean_fingerprint_at(sample, ta[::3], MODEL_DEPTH_MM)), 3),
     }
 
 
@@ -102,11 +82,12 @@ def main() -> int:
     truth = ses.by_topic[keys.sim_truth]
     truth_t = np.array([m["stamp_ns"] for m in truth])
     truth_h = np.array([m["contact_height_mm"] for m in truth])
+    truth_xy_mm = np.array([m["surface_xy_m"] for m in truth], float) * 1e3  # the point spectro's sim used
     spectra = ses.by_topic[keys.spectrum]
     found = sorted({m["sample_id"] for m in spectra if m["stage"] == "manual"}
                    & {m["sample_id"] for m in spectra if m["stage"] == "scan"})
     probe = Probe()
-    out = {s: split(spectra, truth_t, truth_h, s, probe) for s in (args.samples or found)}
+    out = {s: split(spectra, truth_t, truth_h, truth_xy_mm, s, probe) for s in (args.samples or found)}
     print(json.dumps({"command": "python scripts/manual_spectra_split.py " + " ".join(sys.argv[1:]),
                       "model_depth_mm": MODEL_DEPTH_MM, "samples": out}, indent=2))
     return 0

@@ -43,15 +43,21 @@ class Probe:
         with self.sim.reference_conditions("white"):
             self.white = self.sim.read_counts()
 
-    def mean_fingerprint(self, sample: str, plans: list[TrialPlan], depth_mm: float, points: int) -> np.ndarray:
+    def mean_fingerprint_at(self, sample: str, xy_mm: np.ndarray, depth_mm: float) -> np.ndarray:
+        """Mean fingerprint over the points ``xy_mm`` (N, 2; sample frame, mm), each at a steady
+        ``depth_mm`` pressed in."""
         rows = []
-        for p in plans:
-            a, b = np.asarray(p.start_xy_m), np.asarray(p.end_xy_m)
-            for t in np.linspace(0.0, 1.0, points):
-                x_mm, y_mm = (a + t * (b - a)) * 1000.0
-                self.sim.set_contact(sample, -depth_mm, indentation_force_n(sample, -depth_mm), (x_mm, y_mm))
-                rows.append(self.proc.process(self.sim.read_counts(), self.dark, self.white).mu_drs)
+        for x_mm, y_mm in np.asarray(xy_mm, float):
+            self.sim.set_contact(sample, -depth_mm, indentation_force_n(sample, -depth_mm), (x_mm, y_mm))
+            rows.append(np.ravel(self.proc.process(self.sim.read_counts(), self.dark, self.white).mu_drs))
         return np.asarray(fingerprint(np.asarray(rows, float)).mean(axis=0))
+
+    def mean_fingerprint(self, sample: str, plans: list[TrialPlan], depth_mm: float, points: int) -> np.ndarray:
+        """Mean fingerprint over ``points`` points along each plan's line."""
+        t = np.linspace(0.0, 1.0, points)[:, None]
+        xy_mm = [(np.asarray(p.start_xy_m) + t * (np.asarray(p.end_xy_m) - np.asarray(p.start_xy_m))) * 1000.0
+                 for p in plans]
+        return self.mean_fingerprint_at(sample, np.concatenate(xy_mm), depth_mm)
 
 
 def rmse_e3(a: np.ndarray, b: np.ndarray) -> float:

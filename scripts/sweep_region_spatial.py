@@ -23,8 +23,6 @@ from spectra_rmse_sensitivity import TRIALS, Probe  # noqa: E402
 
 from drs_scan.trials import SweepConfig, TrialConfig, plan_sweeps, plan_trials  # noqa: E402
 from services.spectro.analysis import spectral_angle_deg  # noqa: E402
-from services.spectro.processing import fingerprint  # noqa: E402
-from services.spectro.scenarios import indentation_force_n  # noqa: E402
 
 DEPTH_MM = 0.3
 STEP_M = 0.0015
@@ -40,15 +38,6 @@ def points_along(path: list[tuple[float, float]], step_m: float = STEP_M) -> lis
     return out
 
 
-def mean_fingerprint(probe: Probe, sample: str, points: list[np.ndarray]) -> np.ndarray:
-    """Mean fingerprint at ``DEPTH_MM`` over ``points`` (sample frame, m)."""
-    rows = []
-    for x, y in points:
-        probe.sim.set_contact(sample, -DEPTH_MM, indentation_force_n(sample, -DEPTH_MM), (x * 1e3, y * 1e3))
-        rows.append(np.ravel(probe.proc.process(probe.sim.read_counts(), probe.dark, probe.white).mu_drs))
-    return np.asarray(fingerprint(np.asarray(rows)).mean(axis=0))
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--half-mm", type=float, nargs="+", default=[20.0, 25.0], help="sweep region half-sizes")
@@ -58,12 +47,12 @@ def main() -> int:
     for sample, n in TRIALS.items():
         lines = [pt for p in plan_trials(sample, (0.0, 0.0), TrialConfig(trials=n, seed=0))
                  for pt in points_along([p.start_xy_m, p.end_xy_m])]
-        auto = mean_fingerprint(probe, sample, lines)
+        auto = probe.mean_fingerprint_at(sample, np.asarray(lines) * 1e3, DEPTH_MM)
         out[sample] = {}
         for half in args.half_mm:
             sweeps = [pt for path in plan_sweeps((0.0, 0.0), 5, SweepConfig(region_half_mm=half))
                       for pt in points_along(path)]
-            angle = spectral_angle_deg(mean_fingerprint(probe, sample, sweeps), auto)
+            angle = spectral_angle_deg(probe.mean_fingerprint_at(sample, np.asarray(sweeps) * 1e3, DEPTH_MM), auto)
             out[sample][f"half_{half:g}_mm"] = round(angle, 3)
     print(json.dumps({"command": "python scripts/sweep_region_spatial.py " + " ".join(sys.argv[1:]),
                       "depth_mm": DEPTH_MM, "angle_deg": out}, indent=2))

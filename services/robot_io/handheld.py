@@ -225,7 +225,8 @@ class Polyline:
         seg = np.diff(self.points, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
         if np.any(seg_len < 1e-3):
-            raise ValueError(f"hand-held path has a segment shorter than 1 mm ({seg_len.min() * 1000:.2f} mm)")
+            raise ValueError("hand-held line is too short: a segment shorter than 1 mm "
+                             f"({seg_len.min() * 1000:.2f} mm)")
         self.cum = np.concatenate([[0.0], np.cumsum(seg_len)])
         self.length = float(self.cum[-1])
         self.dirs = seg / seg_len[:, None]
@@ -280,8 +281,6 @@ def make_path_trajectory(points_m: np.ndarray, current_tip_m: np.ndarray, params
         raise ValueError(f"hand-held path needs at least two 3-D points, got shape {pts.shape}")
     if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(cur))):
         raise ValueError("hand-held line points must be finite")
-    if pts.shape[0] == 2 and np.linalg.norm(pts[1] - pts[0]) < 1e-3:
-        raise ValueError(f"hand-held line is too short ({np.linalg.norm(pts[1] - pts[0]) * 1000:.2f} mm)")
     p = params
     path = Polyline(pts, p.corner_radius_mm / 1000.0)
     start = pts[0]
