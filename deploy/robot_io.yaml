@@ -58,7 +58,7 @@ handheld:                  # operator model: every value is an assumption (see h
   drift_tau_s: 3.0
   height_sd_mm: 0.3
   height_tau_s: 1.0
-  contact_offset_mm: 0.0
+  contact_offset_mm: -0.3
   excursion_rate_hz: 0.15
   excursion_min_mm: 1.0
   excursion_max_mm: 2.0

@@ -42,23 +42,23 @@ height_pid:
 mixer:
   samples:
     liver_phantom:
-      h_star_mm: 0.0
+      h_star_mm: -0.3
       alpha: 0.2
       k_mm: 4.0
     stomach_phantom:
-      h_star_mm: 0.0
+      h_star_mm: -0.3
       alpha: 0.3
       k_mm: 4.0
     rump_steak:
-      h_star_mm: 0.0
+      h_star_mm: -0.3
       alpha: 0.4
       k_mm: 4.0
     lamb_liver:
-      h_star_mm: 0.0
+      h_star_mm: -0.3
       alpha: 0.2
       k_mm: 4.0
   default:
-    h_star_mm: 0.0
+    h_star_mm: -0.3
     alpha: 0.2
     k_mm: 4.0
   use_seed_tuning: false

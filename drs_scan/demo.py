@@ -31,6 +31,7 @@ from common.schemas import Image, RobotState, ServoStatus, Stage, Target, Twist
 
 from . import launch
 from .client import ClientError, SystemClient
+from .evaluation import h_star_of, servo_config
 from .report import write_report
 
 log = logging.getLogger(__name__)
@@ -175,7 +176,8 @@ def run_scan(cfg: DemoConfig) -> Path:
         recordings = sorted((Path(lcfg.run_dir) / "recordings").glob("*.mcap"))
         if not recordings:
             raise ClientError("the recorder wrote no file")
-        return write_report(recordings[-1], out / "report", title=f"drs-scan demo: {cfg.sample}")
+        h_star = {cfg.sample: h_star_of(servo_config(), cfg.sample)}
+        return write_report(recordings[-1], out / "report", h_star, title=f"drs-scan demo: {cfg.sample}")
     finally:
         if not cfg.keep_up:
             sup.shutdown()

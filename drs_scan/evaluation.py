@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,14 +83,14 @@ class EvalConfig:
         return self.trials or SEED_TRIALS.get(sample, 10)
 
 
-def _servo_tuning() -> ServoConfig:
-    return load_config(ServoConfig, launch.DEPLOY / "servo.yaml")
+def servo_config(servo_set: Sequence[str] = ()) -> ServoConfig:
+    """servo's deployed configuration with ``--set`` overrides (what the launched servo runs)."""
+    return load_config(ServoConfig, launch.DEPLOY / "servo.yaml", list(servo_set))
 
 
 def h_star_of(servo: ServoConfig, sample: str) -> float:
     """Settle height servo uses on ``sample`` (mm)."""
-    table = servo.mixer.samples
-    return float((table.get(sample) or servo.mixer.default).h_star_mm)
+    return float(servo.mixer.tuning_for(sample).h_star_mm)
 
 
 class System:
@@ -171,7 +171,7 @@ def run_campaign(cfg: EvalConfig, progress: Callable[[dict[str, Any]], object] |
     ``progress`` is called with the result so far after each sample and configuration (the CLI
     writes it out: a campaign cut short keeps what it measured)."""
     report = progress or (lambda _result: None)
-    servo = _servo_tuning()
+    servo = servo_config()
     result: dict[str, Any] = {"config": {"samples": cfg.samples, "seed": cfg.seed, "perception": cfg.perception,
                                          "trials": {s: cfg.trials_for(s) for s in cfg.samples}},
                               "samples": {}, "ablation": {}, "jacobian": {},

@@ -8,6 +8,9 @@ the truth contact height at each spectrum's stamp give:
 - ``manual_h_mm_pct`` / ``auto_h_mm_pct``: the 5th, 25th, 50th, 75th and 95th percentiles of
   the contact height (mm, 0 = contact plane, > 0 an air gap) of each set, and
   ``manual_out_of_contact`` the fraction of manual spectra with ``h`` > 0.05 mm;
+- ``auto_out_of_contact``: the same for the automatic spectra (the twin's contact flag is no
+  measure of it: a block resting on a sliding tip takes its force in 1-ms bursts, so the flag is
+  off in most truth samples even 0.3 mm pressed in, while the mean force is the spring's);
 - ``by_height``: per bin of the manual spectra's contact height, their count and the angle of
   their mean fingerprint to the automatic mean;
 - ``spatial_only_deg``: the angle between the mean fingerprints of spectro's simulated
@@ -44,15 +47,16 @@ HEIGHT_BINS_MM = ((-9.0, -0.5), (-0.5, -0.2), (-0.2, 0.05), (0.05, 0.5), (0.5, 9
 MODEL_DEPTH_MM = 0.3
 
 
-def split(spectra: list[dict[str, Any]], truth_t: np.ndarray, truth_h: np.ndarray, truth_xy_mm: np.ndarray,
-          sample: str, probe: Probe) -> dict[str, Any]:
-    """The figures of one sample (see the module docstring)."""
-    def stage(name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def split(spectra: list[dict[str, Any]], truth: dict[str, np.ndarray], sample: str, probe: Probe) -> dict[str, Any]:
+    """The figures of one sample (see the module docstring); ``truth`` holds the columns ``t``
+    (stamp ns), ``h`` (contact height mm) and ``xy_mm``."""
+    def stage(name: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         rows = [m for m in spectra if m["sample_id"] == sample and m["stage"] == name]
-        i = np.clip(np.searchsorted(truth_t, [m["stamp_ns"] for m in rows]), 0, len(truth_t) - 1)
-        return np.asarray(fingerprint(np.array([m["mu_drs"] for m in rows]))), truth_h[i], truth_xy_mm[i]
-    fm, hm, tm = stage("manual")
-    fa, ha, ta = stage("scan")
+        i = np.clip(np.searchsorted(truth["t"], [m["stamp_ns"] for m in rows]), 0, len(truth["t"]) - 1)
+        return np.asarray(fingerprint(np.array([m["mu_drs"] for m in rows]))), {k: v[i] for k, v in truth.items()}
+    fm, tru_m = stage("manual")
+    fa, tru_a = stage("scan")
+    hm, tm, ha, ta = tru_m["h"], tru_m["xy_mm"], tru_a["h"], tru_a["xy_mm"]
     mean_a = fa.mean(axis=0)
     pct = [5, 25, 50, 75, 95]
     bins = []
@@ -66,6 +70,7 @@ def split(spectra: list[dict[str, Any]], truth_t: np.ndarray, truth_h: np.ndarra
         "manual_h_mm_pct": np.round(np.percentile(hm, pct), 2).tolist(),
         "auto_h_mm_pct": np.round(np.percentile(ha, pct), 2).tolist(),
         "manual_out_of_contact": round(float(np.mean(hm > 0.05)), 3),
+        "auto_out_of_contact": round(float(np.mean(ha > 0.05)), 3),
         "by_height": bins,
         "spatial_only_deg": round(spectral_angle_deg(probe.mean_fingerprint_at(sample, tm[::3], MODEL_DEPTH_MM),
                                                      probe.mean_fingerprint_at(sample, ta[::3], MODEL_DEPTH_MM)), 3),
@@ -79,15 +84,15 @@ def main() -> int:
     args = ap.parse_args()
     keys = Keys()
     ses = load_session(args.recording, keys)
-    truth = ses.by_topic[keys.sim_truth]
-    truth_t = np.array([m["stamp_ns"] for m in truth])
-    truth_h = np.array([m["contact_height_mm"] for m in truth])
-    truth_xy_mm = np.array([m["surface_xy_m"] for m in truth], float) * 1e3  # the point spectro's sim used
+    rows = ses.by_topic[keys.sim_truth]
+    truth = {"t": np.array([m["stamp_ns"] for m in rows]),
+             "h": np.array([m["contact_height_mm"] for m in rows]),
+             "xy_mm": np.array([m["surface_xy_m"] for m in rows], float) * 1e3}  # the point spectro's sim used
     spectra = ses.by_topic[keys.spectrum]
     found = sorted({m["sample_id"] for m in spectra if m["stage"] == "manual"}
                    & {m["sample_id"] for m in spectra if m["stage"] == "scan"})
     probe = Probe()
-    out = {s: split(spectra, truth_t, truth_h, truth_xy_mm, s, probe) for s in (args.samples or found)}
+    out = {s: split(spectra, truth, s, probe) for s in (args.samples or found)}
     print(json.dumps({"command": "python scripts/manual_spectra_split.py " + " ".join(sys.argv[1:]),
                       "model_depth_mm": MODEL_DEPTH_MM, "samples": out}, indent=2))
     return 0

@@ -155,13 +155,10 @@ def cmd_twin_up(args: argparse.Namespace) -> int:
 
 def h_star_for(servo_set: list[str]) -> Any:
     """A function sample id → the settle height servo uses there (its config plus overrides)."""
-    from common.config import load_config
-    from common.service import DEPLOY_DIR
-    from services.servo.config import SEED_TUNING, ServoConfig
+    from drs_scan.evaluation import h_star_of, servo_config
 
-    cfg = load_config(ServoConfig, DEPLOY_DIR / "servo.yaml", servo_set)
-    table = SEED_TUNING if cfg.mixer.use_seed_tuning else cfg.mixer.samples
-    return lambda sample: table.get(sample, cfg.mixer.default).h_star_mm
+    cfg = servo_config(servo_set)
+    return lambda sample: h_star_of(cfg, sample)
 
 
 def cmd_twin_trials(args: argparse.Namespace) -> int:

@@ -120,9 +120,10 @@ class ContactFusionConfig:
     which the networks place better (held-out centre error 0.26 px against the tip's 0.44 /
     0.97 px, docs/perception.md; the tip detector's error also depends on the relief around the
     tip on the stomach phantom). The tip measurement becomes ``(1 - w) tip + w light`` with
-    ``w = light_weight * max(0, 1 - |h| / band_mm)``, ``h`` the filtered contact height at the
-    frame's stamp (mm, 0 at the standard contact plane): full weight at the contact plane, none
-    from ``band_mm`` above it (where the spot lies below the tip and apart from it in the image).
+    ``w = light_weight * max(0, 1 - max(h, 0) / band_mm)``, ``h`` the filtered contact height at
+    the frame's stamp (mm, 0 at the standard contact plane, < 0 pressed in): full weight at and
+    below the contact plane (servo scans 0.3 mm pressed in), none from ``band_mm`` above it
+    (where the spot lies below the tip and apart from it in the image).
     """
 
     enabled: bool = True

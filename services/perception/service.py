@@ -336,7 +336,7 @@ class PerceptionService:
         h = self.height.estimate(stamp_ns)
         if h is None or not h.valid:
             return result.tip_px
-        w = fc.light_weight * max(0.0, 1.0 - abs(float(h.pos[0])) / fc.band_mm)
+        w = fc.light_weight * max(0.0, 1.0 - max(float(h.pos[0]), 0.0) / fc.band_mm)
         if w <= 0.0:
             return result.tip_px
         self.counts["tip_fused"] += 1

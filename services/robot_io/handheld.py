@@ -70,8 +70,11 @@ class HandheldParams:
     """Standard deviation of the contact-height wander around the contact plane (assumption)."""
     height_tau_s: float = 1.0
     """Correlation time of the height wander (assumption)."""
-    contact_offset_mm: float = 0.0
-    """Mean hand height relative to the standard contact plane (assumption; negative = pressing)."""
+    contact_offset_mm: float = -0.3
+    """Mean hand height relative to the standard contact plane (negative = pressing). The seed's
+    operator was told to scan "with minimal force while maintaining firm contact": the hand aims
+    at the same firm contact as servo's settle height (``services.servo.config.FIRM_CONTACT_MM``),
+    its wander and excursions around that (assumption)."""
     excursion_rate_hz: float = 0.15
     """Rate of lifts/presses during the scan (assumption)."""
     excursion_min_mm: float = 1.0

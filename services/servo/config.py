@@ -91,15 +91,26 @@ class SampleTuning:
     k_mm: float = 4.0
 
 
+FIRM_CONTACT_MM = -0.3
+"""Our settle height on every sample (mm below the standard contact plane): firm contact with
+minimal force, as the seed's operator was instructed to scan and as its robot was set ("the
+optimal contact plane"). The twin's contact plane (h = 0) is where the probe face just touches
+the rest surface, the verge of contact: at h* = 0 the scan's own height spread (p5-p95 about
+±0.2 mm over session 7's campaign) left most automatic spectra in a 0-0.3 mm air gap or at zero
+force. 0.3 mm keeps the probe on the tissue through that spread, at 0.18 / 0.11 / 0.075 /
+0.013 N (5.6 / 3.5 / 2.4 / 0.4 kPa) on the four samples' springs, below the ~6.9-9 kPa of light
+probe pressure (REFERENCE.md, Contact pressure)."""
+
+
 def _twin_tuning() -> dict[str, SampleTuning]:
-    # Ours, for the digital twin. h* = 0 everywhere: the twin's height estimator is trained on
-    # the twin's own contact plane, so the seed's per-sample offsets (which calibrated their
-    # estimator) are not needed; alpha as the seed (it sets how gently VS acts on tissue).
+    # Ours, for the digital twin: h* = FIRM_CONTACT_MM everywhere (the twin's height estimator is
+    # trained on the twin's own contact plane, so the seed's per-sample offsets, which calibrated
+    # their estimator, are not needed); alpha as the seed (it sets how gently VS acts on tissue).
     return {
-        "liver_phantom": SampleTuning(0.0, 0.2, 4.0),
-        "stomach_phantom": SampleTuning(0.0, 0.3, 4.0),
-        "rump_steak": SampleTuning(0.0, 0.4, 4.0),
-        "lamb_liver": SampleTuning(0.0, 0.2, 4.0),
+        "liver_phantom": SampleTuning(FIRM_CONTACT_MM, 0.2, 4.0),
+        "stomach_phantom": SampleTuning(FIRM_CONTACT_MM, 0.3, 4.0),
+        "rump_steak": SampleTuning(FIRM_CONTACT_MM, 0.4, 4.0),
+        "lamb_liver": SampleTuning(FIRM_CONTACT_MM, 0.2, 4.0),
     }
 
 
@@ -129,7 +140,7 @@ class MixerConfig:
     ``services.servo.ibvs.surface_inverse``)."""
 
     samples: dict[str, SampleTuning] = field(default_factory=_twin_tuning)
-    default: SampleTuning = field(default_factory=SampleTuning)
+    default: SampleTuning = field(default_factory=lambda: SampleTuning(FIRM_CONTACT_MM))
     use_seed_tuning: bool = False
     beta_min: float | None = None
     descent_min_m_s: float = 0.002
@@ -143,6 +154,12 @@ class MixerConfig:
     too. At rest the fit leaves ``e_light = w d / (1 + w)`` and ``w e_tip`` the same, at most
     ``consistent_px / 2`` (at ``d = consistent_px``): keep it below ``stages.approach_tol_px``
     or a disagreement of that size can never settle. 0 = off."""
+
+    def tuning_for(self, sample_id: str) -> SampleTuning:
+        """Settings of ``sample_id`` (the seed's table with ``use_seed_tuning``; ``default`` for an
+        unknown or empty id)."""
+        table = SEED_TUNING if self.use_seed_tuning else self.samples
+        return table.get(sample_id, self.default)
 
 
 @dataclass

@@ -31,7 +31,7 @@ from common.clock import RobotClock, age_s, ns_to_s, s_to_ns
 from common.errors import DrsError
 from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
 
-from .config import SEED_TUNING, SampleTuning, ServoConfig
+from .config import SampleTuning, ServoConfig
 from .ibvs import Ibvs, feature_error, feedforward, surface_inverse, tip_weight
 from .jacobian import InverseJacobian
 from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
@@ -218,9 +218,7 @@ class ServoController:
     def tuning(self) -> SampleTuning:
         """Mixer settings of the sample being scanned (target's sample id, else robot's)."""
         sample = (self.line.sample_id if self.line else "") or (self.robot.sample_id if self.robot else "")
-        m = self.cfg.mixer
-        table = SEED_TUNING if m.use_seed_tuning else m.samples
-        return table.get(sample, m.default)
+        return self.cfg.mixer.tuning_for(sample)
 
     def _set_stage(self, stage: str, reason: str) -> None:
         if stage != self.stage:

@@ -92,6 +92,7 @@ def test_features_carry_the_source_stamp_filtered_position_and_covariance(svc_bu
 
 @pytest.mark.parametrize("level, enabled, expected_v", [
     (50, True, 240 + 0.9 * 5),  # h = 0: the light (5 px below the tip) gets its full weight
+    (45, True, 240 + 0.9 * 5),  # h = -0.5 mm, pressed in: the tip stands on the surface, full weight
     (55, True, 240 + 0.45 * 5),  # h = 0.5 mm: half of it
     (65, True, 240.0),  # h = 1.5 mm: out of the band, the tip as detected
     (50, False, 240.0),  # fusion switched off

@@ -67,7 +67,7 @@ def test_hand_follows_an_uneven_surface_when_given_one():
     def bumps(x: float, y: float) -> float:
         return 0.10 + 0.004 * np.sin(2 * np.pi * y / 0.03)
 
-    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=0.0)
+    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=0.0, contact_offset_mm=0.0)
     traj = make_trajectory(START, END, CUR, p, 5, surface_z=bumps)
     scan = traj.phase == SCAN
     hand = traj.pos_m[scan] - traj.tremor_m[scan]
@@ -75,6 +75,22 @@ def test_hand_follows_an_uneven_surface_when_given_one():
     np.testing.assert_allclose(hand[:, 2], below, atol=2e-5)  # on the surface, not the chord
     flat = make_trajectory(START, END, CUR, p, 5)
     np.testing.assert_allclose((flat.pos_m - flat.tremor_m)[flat.phase == SCAN, 2], 0.10, atol=1e-9)
+
+
+def test_the_operator_presses_in_by_the_contact_offset_on_average():
+    # "minimal force while maintaining firm contact": the hand's mean height is the offset below
+    # the contact plane, with the wander and the excursions around it
+    p = HandheldParams(excursion_rate_hz=0.0, drift_sd_mm=0.0, contact_offset_mm=-0.3)
+    heights = []
+    for seed in range(6):
+        traj = make_trajectory(START, END, CUR, p, seed)
+        scan = traj.phase == SCAN
+        ramped = np.arange(scan.sum()) / p.sample_rate_hz >= p.ramp_s
+        heights.append(((traj.pos_m - traj.tremor_m)[scan, 2][ramped] - START[2]) * 1000.0)
+    h = np.concatenate(heights)
+    assert h.mean() == pytest.approx(-0.3, abs=0.1)
+    assert 0.15 < h.std() < 0.45  # the 0.3 mm wander is still there
+    assert np.mean(h < 0.0) > 0.75  # mostly pressed in, not hovering at the verge of contact
 
 
 def test_rejects_degenerate_lines():
@@ -138,7 +154,7 @@ def _distance_to_polyline(q: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def test_a_path_is_swept_end_to_end_with_rounded_corners():
-    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=0.0)
+    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=0.0, contact_offset_mm=0.0)
     traj = make_path_trajectory(SWEEP, CUR, p, 4)
     scan = traj.phase == SCAN
     hand = traj.pos_m[scan] - traj.tremor_m[scan]
@@ -157,7 +173,7 @@ def test_a_path_is_swept_end_to_end_with_rounded_corners():
 
 
 def test_a_path_drifts_across_its_local_direction():
-    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=1.0)
+    p = HandheldParams(excursion_rate_hz=0.0, height_sd_mm=0.0, drift_sd_mm=1.0, contact_offset_mm=0.0)
     traj = make_path_trajectory(SWEEP, CUR, p, 2)
     scan = traj.phase == SCAN
     hand = traj.pos_m[scan] - traj.tremor_m[scan]

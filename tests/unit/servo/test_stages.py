@@ -434,7 +434,7 @@ def test_status_reports_stage_errors_and_beta(fd: Feeder) -> None:
     st = fd.ctl.status(seq=3)
     assert (st.stage, st.line_id, st.seq) == (Stage.APPROACH, "L7", 3)
     assert st.error_px == pytest.approx([10.0, -10.0, 10.0, 10.0])
-    assert st.height_err_mm == pytest.approx(8.0)
+    assert st.height_err_mm == pytest.approx(8.0 - fd.ctl.tuning().h_star_mm)  # h - h*
     assert 0.2 < st.beta < 1.0
     assert st.stamp_ns == fd.t_ns
 
