@@ -12,7 +12,7 @@ The seed's own figures come from units drawn the same way (its 10-25 lines and 5
 this is the scale on which ours and the seed's can be told apart. No truth is read.
 
 Usage: ``python scripts/table2_bootstrap.py runs/eval/main/recordings/session-*.mcap
-[--resamples 2000] [--seed 0]`` (about 4 minutes on 2 cores).
+[--resamples 2000] [--seed 0]`` (about a minute on 2 cores, most of it reading the file).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +35,22 @@ from services.spectro.analysis import spectral_angle_deg  # noqa: E402
 from services.spectro.processing import fingerprint  # noqa: E402
 
 
-def units(rows: list[dict[str, Any]], by_line: bool, gap_s: float) -> list[np.ndarray]:
-    """Fingerprints (N, M) of each scanning unit: per line, or per pass split at time gaps."""
+@dataclass
+class Unit:
+    """One line's or pass's fingerprints, kept as their count and per-wavelength sums (a draw's
+    pooled mean and standard deviation come from these without stacking the spectra again)."""
+
+    n: int
+    s1: np.ndarray
+    s2: np.ndarray
+
+    @classmethod
+    def of(cls, fps: np.ndarray) -> Unit:
+        return cls(len(fps), fps.sum(axis=0), (fps**2).sum(axis=0))
+
+
+def units(rows: list[dict[str, Any]], by_line: bool, gap_s: float) -> list[Unit]:
+    """Each scanning unit's spectra: per line, or per pass split at time gaps."""
     rows = sorted(rows, key=lambda m: m["_log_time_ns"])
     groups: list[list[dict[str, Any]]] = []
     for m in rows:
@@ -44,18 +59,25 @@ def units(rows: list[dict[str, Any]], by_line: bool, gap_s: float) -> list[np.nd
         if new:
             groups.append([])
         groups[-1].append(m)
-    return [np.asarray(fingerprint(np.array([m["mu_drs"] for m in g]))) for g in groups]
+    return [Unit.of(np.asarray(fingerprint(np.array([m["mu_drs"] for m in g])))) for g in groups]
 
 
-def figures(auto: list[np.ndarray], manual: list[np.ndarray]) -> tuple[float, float, bool]:
+def pooled(drawn: list[Unit]) -> tuple[np.ndarray, float]:
+    """Mean fingerprint of the drawn units' spectra and their per-wavelength standard deviation
+    (ddof = 1) averaged over wavelength, as Table II's σ."""
+    n = sum(u.n for u in drawn)
+    mean = sum(u.s1 for u in drawn) / n
+    var = (sum(u.s2 for u in drawn) - n * mean**2) / (n - 1)
+    return mean, float(np.sqrt(np.maximum(var, 0.0)).mean())
+
+
+def figures(auto: list[Unit], manual: list[Unit]) -> tuple[float, float, bool]:
     """(angle in degrees, ‖Δ‖₂ ×1e-3, σ_A < σ_M) of the pooled spectra of the given units."""
-    fa, fm = np.concatenate(auto), np.concatenate(manual)
-    ma, mm = fa.mean(axis=0), fm.mean(axis=0)
-    sigma = (fa.std(axis=0, ddof=1).mean(), fm.std(axis=0, ddof=1).mean())
-    return spectral_angle_deg(mm, ma), float(np.linalg.norm(ma - mm) * 1e3), bool(sigma[0] < sigma[1])
+    (ma, sa), (mm, sm) = pooled(auto), pooled(manual)
+    return spectral_angle_deg(mm, ma), float(np.linalg.norm(ma - mm) * 1e3), sa < sm
 
 
-def bootstrap(auto: list[np.ndarray], manual: list[np.ndarray], seed_angle: float, n: int,
+def bootstrap(auto: list[Unit], manual: list[Unit], seed_angle: float, n: int,
               rng: np.random.Generator) -> dict[str, Any]:
     """The figures on the units as run, and their spread over ``n`` draws with replacement."""
     draws = [figures([auto[i] for i in rng.integers(len(auto), size=len(auto))],

@@ -44,9 +44,9 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
 
     from .. import launch
     from ..client import SystemClient
+    from ..evaluation import h_star_of, servo_config
     from ..latency import Listener, pair, stream_rtf, summarise
     from ..trials import TrialConfig, run_trials
-    from .oracle import h_star_for
 
     started = time.monotonic()
     load_before = _load()
@@ -77,7 +77,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             listener.wait_ready(60.0, nice=args.listener_nice)
             t_scan = time.monotonic()
             load_start = _load()
-            records = run_trials(client, args.sample, tcfg, h_star_mm=h_star_for(args.servo_set)(args.sample))
+            h_star = h_star_of(servo_config(args.servo_set), args.sample)
+            records = run_trials(client, args.sample, tcfg, h_star_mm=h_star)
             scan_wall_s = time.monotonic() - t_scan
             load_end = _load()
             robot_status = client.robot("status")

@@ -153,26 +153,19 @@ def cmd_twin_up(args: argparse.Namespace) -> int:
     return 0
 
 
-def h_star_for(servo_set: list[str]) -> Any:
-    """A function sample id → the settle height servo uses there (its config plus overrides)."""
-    from drs_scan.evaluation import h_star_of, servo_config
-
-    cfg = servo_config(servo_set)
-    return lambda sample: h_star_of(cfg, sample)
-
-
 def cmd_twin_trials(args: argparse.Namespace) -> int:
     """Launch, run the trials on each sample, write the summary and the raw series."""
     from common.bus import ZenohBus
 
     from .. import launch
     from ..client import SystemClient
+    from ..evaluation import h_star_of, servo_config
     from ..trials import TrialConfig, TrialRecord, run_trials, save_series, summary
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tcfg = TrialConfig(trials=args.trials, seed=args.seed, speed_mm_s=args.speed_mm_s)
-    h_star = h_star_for(args.servo_set)
+    servo = servo_config(args.servo_set)
     started = time.monotonic()
     per_sample: dict[str, list[TrialRecord]] = {}
 
@@ -187,7 +180,7 @@ def cmd_twin_trials(args: argparse.Namespace) -> int:
         client = SystemClient(bus)
         client.robot("reset", seed=args.twin_seed)
         for sample in args.samples:
-            per_sample[sample] = run_trials(client, sample, tcfg, h_star_mm=h_star(sample), progress=progress)
+            per_sample[sample] = run_trials(client, sample, tcfg, h_star_mm=h_star_of(servo, sample), progress=progress)
     records = [r for recs in per_sample.values() for r in recs]
     result = {"command": "drs " + " ".join(sys.argv[1:]), "wall_s": round(time.monotonic() - started, 1),
               "trial_config": vars(tcfg), "servo_set": args.servo_set, "oracle_set": args.oracle_set,

@@ -295,9 +295,8 @@ class Pipeline:
         prob = torch.sigmoid(logits)[0, 0].float().cpu().numpy()
         centre, area, mask = largest_blob(prob, self.light_threshold, self.light_open_px, self.light_min_area_px)
         if centre is not None:
-            centre = (centre[0] + x0, centre[1] + y0)
-            if self.surface is not None:
-                centre = self.surface.centroid_px(mask, (x0, y0))
+            centre = (self.surface.centroid_px(mask, (x0, y0)) if self.surface is not None
+                      else (centre[0] + x0, centre[1] + y0))
         return centre, area, mask, (x0, y0)
 
     def light_crop_centre(

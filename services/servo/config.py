@@ -96,10 +96,10 @@ FIRM_CONTACT_MM = -0.3
 minimal force, as the seed's operator was instructed to scan and as its robot was set ("the
 optimal contact plane"). The twin's contact plane (h = 0) is where the probe face just touches
 the rest surface, the verge of contact: at h* = 0 the scan's own height spread (p5-p95 about
-±0.2 mm over session 7's campaign) left most automatic spectra in a 0-0.3 mm air gap or at zero
-force. 0.3 mm keeps the probe on the tissue through that spread, at 0.18 / 0.11 / 0.075 /
-0.013 N (5.6 / 3.5 / 2.4 / 0.4 kPa) on the four samples' springs, below the ~6.9-9 kPa of light
-probe pressure (REFERENCE.md, Contact pressure)."""
+±0.2 mm over session 7's campaign) left about half of the automatic spectra in a 0.05-0.4 mm air
+gap. 0.3 mm keeps the probe on the tissue through that spread, at 0.21 / 0.13 / 0.08 / 0.013 N
+(6.5 / 4.1 / 2.5 / 0.4 kPa) held still on the four samples (scripts/contact_force_at_depth.py),
+below the ~6.9-9 kPa of light probe pressure (REFERENCE.md, Contact pressure)."""
 
 
 def _twin_tuning() -> dict[str, SampleTuning]:
