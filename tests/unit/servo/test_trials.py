@@ -200,7 +200,9 @@ def test_a_full_trial_is_scored_with_the_values_of_the_script(system) -> None:
         assert rec.final_stage == Stage.DONE
         # servo's script: 1.2 s of approach, then the scan (stage sampled by 10 ms truth)
         assert r.approach_time_s == pytest.approx(1.2, abs=0.02)
-        assert r.approach_end_px < 0.05 and r.approach_height_err_mm < 1e-6
+        # the first truth sample of the scan is the line start or one 5-ms script step past it
+        # (0.05 px at 5 mm/s and 2 px/mm), depending on the phase of the 10-ms truth stream
+        assert r.approach_end_px < 0.06 and r.approach_height_err_mm < 1e-6
         assert r.track_err_tip_px.max() < 1e-6 and r.track_err_light_px.max() < 1e-6
         assert np.median(r.speed_mm_s) == pytest.approx(5.0, rel=0.02)
         assert r.coverage > 0.99
