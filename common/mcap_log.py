@@ -75,6 +75,17 @@ def json_schema_of(cls: type) -> dict[str, Any]:
     }
 
 
+_SCHEMAS: dict[type, dict[str, Any]] = {}
+
+
+def _schema_of(cls: type) -> dict[str, Any]:
+    """:func:`json_schema_of`, computed once per class (the recorder writes hundreds of messages a
+    second; building the schema from the type hints each time took a third of its CPU)."""
+    if cls not in _SCHEMAS:
+        _SCHEMAS[cls] = json_schema_of(cls)
+    return _SCHEMAS[cls]
+
+
 def _jsonable(value: Any) -> Any:
     if isinstance(value, np.ndarray):
         return value.tolist()
@@ -172,7 +183,7 @@ class McapLog:
         """Write a drs message dataclass (its schema name and JSON Schema from its class)."""
         cls = type(msg)
         stamp = getattr(msg, "stamp_ns", None)
-        self.write(topic, cls.SCHEMA, json_schema_of(cls), message_json(msg), log_time_ns=log_time_ns,
+        self.write(topic, cls.SCHEMA, _schema_of(cls), message_json(msg), log_time_ns=log_time_ns,
                    publish_time_ns=stamp if isinstance(stamp, int) and stamp > 0 else None)
 
     def close(self) -> None:

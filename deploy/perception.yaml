@@ -8,9 +8,12 @@ device: cpu                 # cpu or cuda (cuda:0, ...)
 num_threads: 1              # torch intra-op threads: 1 beats 2 on 2 shared cores (docs/index.md, e2e p99 50 -> 33 ms)
 models_dir: models/perception
 jit: true  # trace + freeze the networks with TorchScript at start-up (~40 % less CPU time)
+wrist_after_scene: true     # a wrist frame waits for its stamp's scene frame to be processed first (scene camera alive)
 publish_hz: 30.0            # predictions for skipped frames are not published closer than 0.9/publish_hz
 lost_timeout_s: 0.3         # a feature with no accepted detection for this long is published invalid
 tip_conf_threshold: 0.5     # tip detector objectness needed for a detection
+tip_track_frames: 10        # frames measured by the fine tip stage alone at the last tip, then a full detection (0: always full)
+tip_hint_max_age_s: 0.1     # robot time a tip measurement stays a hint for the next frames
 light_threshold: 0.5        # light UNet probability threshold
 light_min_area_px: 12.0     # smaller largest component: no light detection
 light_open_px: 3            # morphological opening kernel (px, elliptical)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from common.errors import ConfigError
+
 
 @dataclass
 class TipSpec:
@@ -146,10 +148,24 @@ class PerceptionConfig:
     two are ~20 % faster (``drs bench perception --threads 2``)."""
     models_dir: str = "models/perception"
     jit: bool = True
+    wrist_after_scene: bool = True
+    """A wrist frame waits for the scene frame of its stamp to be processed first (unless the
+    scene camera is more than 1.5 frame periods behind): the one inference thread then never
+    runs the height network while a scene frame servo waits for is on its way."""
     """Trace and freeze the networks with TorchScript at start-up (``pipeline.trace_for_inference``)."""
     publish_hz: float = 30.0
     lost_timeout_s: float = 0.3
     tip_conf_threshold: float = 0.5
+    tip_track_frames: int = 10
+    """Scene frames in a row whose tip is measured by the fine stage alone, on the square around
+    the last tip measurement (``Pipeline.track_tip``), before the full coarse + fine detection
+    runs again; it also runs whenever the fine stage misses or the last measurement is older
+    than ``tip_hint_max_age_s``. 0: the full detection on every frame. Saves the coarse stage,
+    a third of a scene frame's CPU time, which the one inference thread needs at 30 + 30 Hz
+    beside the twin's rendering (docs/index.md, latency)."""
+    tip_hint_max_age_s: float = 0.1
+    """Robot time after a tip measurement during which it is a hint (at the approach's image
+    speeds the tip moves a few px in that time; the fine square is 64 px)."""
     light_threshold: float = 0.5
     light_min_area_px: float = 12.0
     light_open_px: int = 3
@@ -167,3 +183,8 @@ class PerceptionConfig:
     kalman: KalmanConfig = field(default_factory=KalmanConfig)
     contact_fusion: ContactFusionConfig = field(default_factory=ContactFusionConfig)
     stats_period_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.tip_track_frames < 0 or self.tip_hint_max_age_s < 0:
+            raise ConfigError(f"tip_track_frames and tip_hint_max_age_s must be >= 0, "
+                              f"got {self.tip_track_frames}, {self.tip_hint_max_age_s}")

@@ -62,8 +62,10 @@ class SceneResult:
 class Estimator(Protocol):
     """What the service needs from the networks (pixels in, measurements out)."""
 
-    def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None) -> SceneResult:
-        """Detect the tip and the light centre in an (H, W, 3) uint8 RGB frame."""
+    def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None,
+              hint_tip_px: tuple[float, float] | None = None) -> SceneResult:
+        """Detect the tip and the light centre in an (H, W, 3) uint8 RGB frame; the hints (frame
+        px) are where the tracks expect the light and the tip, or None for a search of the frame."""
 
     def wrist(self, grey: np.ndarray) -> float:
         """Contact height (mm, 0 = standard contact, negative = pressed in) from a grey frame."""
@@ -260,28 +262,49 @@ class Pipeline:
         point = (det.point[0] * sx, det.point[1] * sy)
         box = (det.box[0] * sx, det.box[1] * sy, det.box[2] * sx, det.box[3] * sy)
         if self.nets.tip_fine is not None and det.conf >= self.tip_conf_threshold:
-            point = self._refine_tip(rgb, point, spec)
+            point = self._refine_tip(rgb, point, spec)[1]
         return det.conf, point, box
 
-    def _refine_tip(self, rgb: np.ndarray, point: tuple[float, float], spec: TipSpec) -> tuple[float, float]:
+    @torch.inference_mode()
+    def track_tip(
+        self, rgb: np.ndarray, hint_px: tuple[float, float]
+    ) -> tuple[float, tuple[float, float], tuple[float, float, float, float]] | None:
+        """The fine stage alone, on the square around ``hint_px`` (where the tip track expects the
+        tip): (confidence, point, box) in frame pixels as :meth:`detect_tip` gives them, or None
+        when there is no fine stage or it does not find the tip there (the caller then searches
+        the whole frame). Skips the coarse stage, a third of a scene frame's CPU time."""
+        if self.nets.tip_fine is None:
+            return None
+        found = self._refine_tip(rgb, hint_px, self.nets.tip_spec)
+        return found if found[0] >= self.tip_conf_threshold else None
+
+    def _refine_tip(
+        self, rgb: np.ndarray, point: tuple[float, float], spec: TipSpec
+    ) -> tuple[float, tuple[float, float], tuple[float, float, float, float]]:
         """Fine stage on a full-resolution square around ``point``; if it moved the point by more
         than an eighth of the square, once more around the new point (the coarse stage's
-        outliers then still end up near the crop centre, where the fine stage was trained)."""
+        outliers then still end up near the crop centre, where the fine stage was trained).
+        Returns the fine stage's first confidence, the point and the crop's box; when that
+        confidence is below the threshold, the point is ``point`` unchanged."""
         size = (spec.fine_crop_px, spec.fine_crop_px)
         assert self.nets.tip_fine is not None
+        first_conf: float | None = None
+        box = (point[0], point[1], point[0], point[1])
         for _ in range(2):
             x0, y0 = crop_origin(point, size, rgb.shape[:2])
             fine = decode(self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device)), spec.head_stride)[
                 0
             ]
+            first_conf = fine.conf if first_conf is None else first_conf
             if fine.conf < self.tip_conf_threshold:
-                return point
+                break
             new = (fine.point[0] + x0, fine.point[1] + y0)
+            box = (fine.box[0] + x0, fine.box[1] + y0, fine.box[2] + x0, fine.box[3] + y0)
             moved = float(np.hypot(new[0] - point[0], new[1] - point[1]))
             point = new
             if moved <= spec.fine_crop_px / 8:
                 break
-        return point
+        return float(first_conf if first_conf is not None else 0.0), point, box
 
     @torch.inference_mode()
     def segment_light(
@@ -311,10 +334,14 @@ class Pipeline:
         off = self.nets.light_spec.crop_offset_px
         return tip_px[0] + off[0], tip_px[1] + off[1]
 
-    def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None) -> SceneResult:
-        """Tip and light centre of one RGB frame (``hint_light_px``: the light track's current
-        estimate, used to centre the light crop)."""
-        conf, point, box = self.detect_tip(rgb)
+    def scene(self, rgb: np.ndarray, hint_light_px: tuple[float, float] | None = None,
+              hint_tip_px: tuple[float, float] | None = None) -> SceneResult:
+        """Tip and light centre of one RGB frame. ``hint_light_px``: the light track's current
+        estimate, used to centre the light crop; ``hint_tip_px``: where the tip was last
+        measured, to run the fine tip stage there alone (:meth:`track_tip`; the full coarse +
+        fine detection when it misses or without a hint)."""
+        tracked = self.track_tip(rgb, hint_tip_px) if hint_tip_px is not None else None
+        conf, point, box = tracked if tracked is not None else self.detect_tip(rgb)
         found = conf >= self.tip_conf_threshold
         result = SceneResult(conf, point if found else None, box if found else None, None, 0.0)
         centre = self.light_crop_centre(result.tip_px, hint_light_px)

@@ -89,6 +89,11 @@ class Slot:
         """True while a frame waits."""
         return self._frame is not None
 
+    def stamp(self) -> int | None:
+        """The waiting frame's stamp (ns), or None."""
+        f = self._frame
+        return None if f is None else f.stamp_ns
+
 
 class Emitter:
     """Sequence numbers and monotonic stamps of one output stream."""
@@ -166,6 +171,12 @@ class PerceptionService:
         self._last_stamp: dict[str, int] = {}
         self._tip_conf = 0.0
         self._light_area = 0.0
+        self._tip_hint: tuple[int, tuple[float, float]] | None = None
+        """(stamp ns, raw tip px) of the last accepted tip measurement, before contact fusion."""
+        self._tracked_in_row = 0
+        self._scene_done_ns = -1
+        """Stamp of the newest scene frame the networks have processed."""
+        self._wrist_hold_ns = int(1.5 * NS_PER_S / cfg.publish_hz)
         self._stats_rate = StampRate(1.0 / cfg.stats_period_s)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -273,6 +284,7 @@ class PerceptionService:
     def _reset_locked(self) -> None:
         for t in (self.tip, self.light, self.height):
             t.reset()
+        self._tip_hint, self._tracked_in_row, self._scene_done_ns = None, 0, -1
         self.features_out.reset()
         self.height_out.reset()
         self._last_stamp.clear()
@@ -284,17 +296,34 @@ class PerceptionService:
         while not self._stop.is_set():
             with self._cv:
                 self._cv.wait_for(
-                    lambda: self._stop.is_set() or self.scene_slot.ready() or self.wrist_slot.ready(),
+                    lambda: self._stop.is_set() or self.scene_slot.ready() or self._wrist_due(),
                     timeout=0.1,
                 )
             self.infer_once()
 
+    def _wrist_due(self) -> bool:
+        """Whether the waiting wrist frame goes to the networks now: once the scene frame of its
+        stamp has been processed, or when none is coming (the scene camera's newest frame is more
+        than 1.5 frame periods older; robot time). Both cameras shoot at the same stamps and the
+        smaller wrist frame tends to arrive first: taken at once, it would hold its scene frame,
+        whose features servo's next command waits for, up by the height network's run."""
+        stamp = self.wrist_slot.stamp()
+        if stamp is None:
+            return False
+        if not self.cfg.wrist_after_scene or stamp <= self._scene_done_ns:
+            return True
+        seen = self._last_stamp.get("scene")
+        return seen is None or stamp - seen > self._wrist_hold_ns
+
     def infer_once(self) -> bool:
-        """Process the waiting scene frame then the waiting wrist frame; True if any. The scene
-        first: its features are what servo's next command waits for (the height changes slowly
-        and servo carries it forward by the tip's own z)."""
+        """Process the waiting scene frame then the waiting wrist frame if it is due
+        (:meth:`_wrist_due`); True if any. The scene first: its features are what servo's next
+        command waits for (the height changes slowly and servo carries it forward by the tip's
+        own z)."""
         did = False
         for camera, slot in (("scene", self.scene_slot), ("wrist", self.wrist_slot)):
+            if camera == "wrist" and not self._wrist_due():
+                continue
             frame = slot.take()
             if frame is None:
                 continue
@@ -312,19 +341,36 @@ class PerceptionService:
     def _process_scene(self, frame: Frame) -> None:
         with self._state:
             hint = self.light.estimate(frame.stamp_ns)
+            tip_hint = self._tip_hint_for(frame.stamp_ns)
         hint_px = tuple(hint.pos) if hint is not None and hint.valid else None
-        result: SceneResult = self.estimator.scene(frame.pixels, hint_px)  # type: ignore[arg-type]
+        result: SceneResult = self.estimator.scene(frame.pixels, hint_px, tip_hint)  # type: ignore[arg-type]
         self.counts["scene_processed"] += 1
         with self._state:
+            self._scene_done_ns = max(self._scene_done_ns, frame.stamp_ns)
             light_ok = result.light_px is not None and self.light.update(frame.stamp_ns, result.light_px)
             tip_px = self._fused_tip(frame.stamp_ns, result) if light_ok else result.tip_px
             tip_ok = tip_px is not None and self.tip.update(frame.stamp_ns, tip_px)
+            self._tip_hint = (frame.stamp_ns, result.tip_px) if tip_ok and result.tip_px is not None else None
             self._tip_conf = result.tip_conf
             if light_ok:
                 self._light_area = result.light_area_px
         self.counts["tip_detections"] += tip_ok
         self.counts["light_detections"] += light_ok
         self._publish("scene", frame.stamp_ns, predicted=not (tip_ok or light_ok))
+
+    def _tip_hint_for(self, stamp_ns: int) -> tuple[float, float] | None:
+        """The last accepted raw tip measurement as the hint for the frame at ``stamp_ns``, or None
+        (a full detection) when there is none, it is older than ``tip_hint_max_age_s`` or
+        ``tip_track_frames`` frames in a row already had a hint; call with ``_state`` held."""
+        last = self._tip_hint
+        fresh = last is not None and 0 <= stamp_ns - last[0] <= self.cfg.tip_hint_max_age_s * NS_PER_S
+        if last is None or not fresh or self._tracked_in_row >= self.cfg.tip_track_frames:
+            self._tracked_in_row = 0
+            self.counts["tip_full_detections"] += 1
+            return None
+        self._tracked_in_row += 1
+        self.counts["tip_hinted"] += 1
+        return last[1]
 
     def _fused_tip(self, stamp_ns: int, result: SceneResult) -> tuple[float, float] | None:
         """The tip measurement, fused with the light centre near the contact plane

@@ -96,6 +96,30 @@ def test_a_large_fine_correction_is_refined_once_more_around_the_new_point() -> 
     assert len(nets.tip_fine.inputs) == 2
 
 
+def test_a_tip_hint_runs_the_fine_stage_alone_around_it() -> None:
+    pipe, nets = make((50.0, 30.0), fine_xy=(33.25, 34.5))
+    res = pipe.scene(frame(), hint_tip_px=(300.0, 200.0))
+    # hint (300, 200) → 64 px crop from (268, 168); fine point (33.25, 34.5) in it
+    assert res.tip_px == pytest.approx((301.25, 202.5), abs=1e-3)
+    assert nets.tip.inputs == [] and nets.tip_fine.inputs == [(64, 64)]
+    assert res.tip_conf > 0.5 and res.tip_box_px is not None
+
+
+def test_a_hint_where_the_fine_stage_sees_no_tip_falls_back_to_the_full_detection() -> None:
+    pipe, nets = make((50.0, 30.0), fine_xy=(33.25, 34.5))
+    nets.tip_fine.xy = None  # nothing in the hinted square (nor, then, in the coarse one)
+    res = pipe.scene(frame(), hint_tip_px=(300.0, 200.0))
+    assert nets.tip.inputs == [(120, 160)]  # the coarse stage searched the frame
+    assert res.tip_px == pytest.approx((200.0, 120.0), abs=1e-3)  # its point, unrefined
+    assert len(nets.tip_fine.inputs) == 2  # once at the hint, once at the coarse point
+
+
+def test_without_a_fine_stage_a_hint_changes_nothing() -> None:
+    pipe, nets = make((50.5, 30.25), refine=False)
+    assert pipe.scene(frame(), hint_tip_px=(300.0, 200.0)).tip_px == pytest.approx((202.0, 121.0), abs=1e-3)
+    assert nets.tip.inputs == [(120, 160)]
+
+
 def test_light_crop_sits_below_the_tip_and_the_centre_comes_back_in_frame_pixels() -> None:
     pipe, _ = make((50.0, 30.0), refine=False)
     res = pipe.scene(frame())

@@ -28,10 +28,12 @@ class FakeEstimator:
     def __init__(self, gate: threading.Event | None = None) -> None:
         self.gate = gate
         self.scenes = 0
+        self.tip_hints: list[tuple[float, float] | None] = []
         self.started = threading.Event()
 
-    def scene(self, rgb: np.ndarray, hint_light_px=None) -> SceneResult:
+    def scene(self, rgb: np.ndarray, hint_light_px=None, hint_tip_px=None) -> SceneResult:
         self.started.set()
+        self.tip_hints.append(hint_tip_px)
         if self.gate is not None:
             assert self.gate.wait(10)
         self.scenes += 1
@@ -116,8 +118,8 @@ def test_near_contact_the_tip_is_fused_with_the_light(level, enabled, expected_v
 
 def test_a_light_outlier_its_gate_rejects_does_not_pull_the_tip() -> None:
     class JumpyLight(FakeEstimator):
-        def scene(self, rgb: np.ndarray, hint_light_px=None) -> SceneResult:
-            r = super().scene(rgb, hint_light_px)
+        def scene(self, rgb: np.ndarray, hint_light_px=None, hint_tip_px=None) -> SceneResult:
+            r = super().scene(rgb, hint_light_px, hint_tip_px)
             if self.scenes == 10:  # one spurious light blob 200 px away
                 return SceneResult(r.tip_conf, r.tip_px, r.tip_box_px, (r.tip_px[0] + 200.0, r.tip_px[1]), 120.0)
             return r
@@ -133,6 +135,56 @@ def test_a_light_outlier_its_gate_rejects_does_not_pull_the_tip() -> None:
     last = outputs(bus, Features)[-1]
     assert svc.light.rejected == 1 and svc.counts["tip_fused"] == 9
     assert last.tip_px[0] == pytest.approx(100.0, abs=0.05)  # the tip as detected in that frame
+
+
+def test_the_last_tip_measurement_is_the_hint_until_a_full_detection_is_due() -> None:
+    cfg = PerceptionConfig(tip_track_frames=3)
+    cfg.contact_fusion.enabled = False
+    est = FakeEstimator()
+    svc = bootstrap(cfg, bus=FakeBus(), models=est)
+    for k in range(9):
+        feed_scene(svc, (k + 1) * 33 * MS, 100 + k, 240)
+        svc.infer_once()
+    # frame 0 has no measurement before it; then 3 hinted frames, a full detection, 3 hinted, ...
+    assert est.tip_hints == [None, (100.0, 240.0), (101.0, 240.0), (102.0, 240.0), None,
+                             (104.0, 240.0), (105.0, 240.0), (106.0, 240.0), None]
+    assert svc.counts["tip_hinted"] == 6 and svc.counts["tip_full_detections"] == 3
+
+
+@pytest.mark.parametrize("case", ["missed", "stale", "off"])
+def test_no_hint_after_a_miss_after_a_gap_or_when_tracking_is_off(case) -> None:
+    cfg = PerceptionConfig(tip_track_frames=0 if case == "off" else 10, tip_hint_max_age_s=0.1)
+    est = FakeEstimator()
+    svc = bootstrap(cfg, bus=FakeBus(), models=est)
+    feed_scene(svc, 33 * MS, 100, 240)
+    svc.infer_once()
+    if case == "missed":
+        feed_scene(svc, 66 * MS, None)  # the tip is not found in this frame
+        svc.infer_once()
+    gap_ms = 150 if case == "stale" else 33  # robot time since the last measurement
+    stamp = (66 if case != "missed" else 99) * MS + (gap_ms - 33) * MS
+    feed_scene(svc, stamp, 101, 240)
+    svc.infer_once()
+    assert est.tip_hints[-1] is None
+
+
+def test_a_wrist_frame_waits_for_the_scene_frame_of_its_stamp_while_the_scene_camera_is_live() -> None:
+    svc = bootstrap(PerceptionConfig(), bus=FakeBus(), models=FakeEstimator())
+    feed_scene(svc, 33 * MS, 100, 240)
+    svc.infer_once()
+    svc.handle_frame("wrist", Received(KEYS.camera_wrist, wrist_payload(66 * MS, 50)))
+    assert not svc.infer_once() and svc.counts["wrist_processed"] == 0  # its scene frame is on its way
+    feed_scene(svc, 66 * MS, 101, 240)
+    assert svc.infer_once() and svc.counts["scene_processed"] == 2 and svc.counts["wrist_processed"] == 1
+
+
+def test_with_the_scene_camera_silent_wrist_frames_go_straight_through() -> None:
+    svc = bootstrap(PerceptionConfig(), bus=FakeBus(), models=FakeEstimator())
+    feed_scene(svc, 33 * MS, 100, 240)
+    svc.infer_once()
+    for k, stamp_ms in enumerate((100, 133, 166)):  # the scene camera's last frame: 67+ ms before
+        svc.handle_frame("wrist", Received(KEYS.camera_wrist, wrist_payload(stamp_ms * MS, 50)))
+        assert svc.infer_once() and svc.counts["wrist_processed"] == k + 1
 
 
 def test_height_is_published_with_sigma_and_wrist_stamp(svc_bus) -> None:
