@@ -9,6 +9,7 @@ logging, and calls ``run``.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import signal
 import threading
@@ -54,10 +55,20 @@ def parse_service_args(name: str, argv: Sequence[str] | None = None) -> argparse
     return p.parse_args(argv)
 
 
+def _dump_stacks_on_crash() -> None:
+    try:
+        faulthandler.enable()
+    except (AttributeError, ValueError, OSError) as exc:  # stderr without a file descriptor (captured)
+        log.warning("no Python stacks on a native crash: %s", exc)
+
+
 def service_main(name: str, cfg_cls: type[T], run: Callable[[T, BusConfig], int],
                  argv: Sequence[str] | None = None) -> int:
-    """Entry point shared by all services: returns the process exit code."""
+    """Entry point shared by all services: returns the process exit code. A fatal signal in
+    native code (SIGSEGV, SIGABRT, ...) dumps every thread's Python stack to stderr, which the
+    supervisor writes to the service's log, so a crash names where it happened."""
     args = parse_service_args(name, argv)
+    _dump_stacks_on_crash()
     env = read_environment()
     setup_logging(args.log_level or env.log_level, name)
     try:
