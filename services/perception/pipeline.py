@@ -288,14 +288,14 @@ class Pipeline:
         confidence is below the threshold, the point is ``point`` unchanged."""
         size = (spec.fine_crop_px, spec.fine_crop_px)
         assert self.nets.tip_fine is not None
-        first_conf: float | None = None
+        first_conf = 0.0
         box = (point[0], point[1], point[0], point[1])
-        for _ in range(2):
+        for k in range(2):
             x0, y0 = crop_origin(point, size, rgb.shape[:2])
             fine = decode(self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device)), spec.head_stride)[
                 0
             ]
-            first_conf = fine.conf if first_conf is None else first_conf
+            first_conf = fine.conf if k == 0 else first_conf
             if fine.conf < self.tip_conf_threshold:
                 break
             new = (fine.point[0] + x0, fine.point[1] + y0)
@@ -304,7 +304,7 @@ class Pipeline:
             point = new
             if moved <= spec.fine_crop_px / 8:
                 break
-        return float(first_conf if first_conf is not None else 0.0), point, box
+        return float(first_conf), point, box
 
     @torch.inference_mode()
     def segment_light(
