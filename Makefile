@@ -3,10 +3,8 @@
 .PHONY: setup demo test test-faults lint bench
 # Process-level fault tests (services killed/stopped mid-scan, two hosts in network namespaces):
 # timing-sensitive on a loaded 2-core machine, run on their own with `make test-faults`.
-# test_safety_stream.py is here since 2026-12-17: its e-stop-through-a-flood bound fails on this
-# machine now (docs/faults.md, open finding 6).
-SYSTEM_FAULTS := tests/faults/test_system_faults.py tests/faults/test_twohost.py tests/faults/test_perception_faults.py \
-	tests/faults/test_safety_stream.py
+# (test_safety_stream.py is back in `make test` since 2026-12-18: docs/faults.md, finding 7.)
+SYSTEM_FAULTS := tests/faults/test_system_faults.py tests/faults/test_twohost.py tests/faults/test_perception_faults.py
 export MUJOCO_GL ?= egl
 VENV := .venv/bin
 

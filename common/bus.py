@@ -2,8 +2,10 @@
 fake for unit tests (the same interface, the same codec, no network).
 
 Rules from DESIGN.md section 9, built in here so services cannot get them wrong:
-- callbacks only hand samples off to a bounded ring (:class:`Inbox`, latest wins), never block;
-  decoding and replies happen in the service's own threads;
+- samples and queries land in Zenoh's native ``RingChannel`` (no Python on Zenoh's network
+  thread, the oldest dropped when full, never blocks); one pump thread per key moves them on to
+  a bounded ring (:class:`Inbox`, latest wins); decoding and replies happen in the service's
+  own threads;
 - images are published express with congestion DROP; twist commands and e-stop with
   REAL_TIME priority and congestion BLOCK (:class:`QoS`);
 - sessions are context managers and close cleanly on SIGINT/SIGTERM.
@@ -28,6 +30,9 @@ from .errors import BusError, DecodeError, QueryError
 from .schemas import Reply, Request
 
 log = logging.getLogger(__name__)
+
+PUMP_JOIN_S = 5.0
+"""How long closing a bus waits for each key's pump thread to end (s, wall)."""
 
 
 class QoS(enum.Enum):
@@ -220,6 +225,23 @@ def zenoh_config(cfg: BusConfig) -> Any:
     return conf
 
 
+def _received(sample: Any) -> Received:
+    """A Zenoh sample as :class:`Received`, stamped with the time it was taken (monotonic ns)."""
+    return Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns())
+
+
+def _incoming_query(query: Any) -> IncomingQuery:
+    """A Zenoh query as an :class:`IncomingQuery` whose ``reply`` answers and finalises it."""
+    payload = query.payload.to_bytes() if query.payload is not None else None
+    qkey = str(query.key_expr)
+
+    def respond(data: bytes) -> None:
+        query.reply(qkey, data)
+        query.drop()
+
+    return IncomingQuery(qkey, payload, respond)
+
+
 class ZenohBus:
     """:class:`Bus` over a Zenoh session (peer mode by default). Use as a context manager."""
 
@@ -233,6 +255,7 @@ class ZenohBus:
             raise BusError(f"cannot open Zenoh session: {exc}") from exc
         self._publishers: dict[tuple[str, QoS], Any] = {}
         self._entities: list[Any] = []
+        self._pumps: list[threading.Thread] = []
         self._lock = threading.Lock()
         self._closed = False
 
@@ -266,28 +289,43 @@ class ZenohBus:
 
     def subscribe(self, key: str, capacity: int = 64) -> Inbox:
         inbox = Inbox(capacity)
-
-        def on_sample(sample: Any) -> None:
-            inbox.put(Received(str(sample.key_expr), sample.payload.to_bytes(), time.monotonic_ns()))
-
-        self._entities.append(self.session.declare_subscriber(key, on_sample))
+        sub = self.session.declare_subscriber(key, self._z.handlers.RingChannel(capacity))
+        self._entities.append(sub)
+        self._pump(sub.handler, inbox, _received, f"bus-sub {key}")
         return inbox
 
     def queryable(self, key: str, capacity: int = 16) -> Inbox:
         inbox = Inbox(capacity)
-
-        def on_query(query: Any) -> None:
-            payload = query.payload.to_bytes() if query.payload is not None else None
-            qkey = str(query.key_expr)
-
-            def respond(data: bytes, q: Any = query, k: str = qkey) -> None:
-                q.reply(k, data)
-                q.drop()
-
-            inbox.put(IncomingQuery(qkey, payload, respond))
-
-        self._entities.append(self.session.declare_queryable(key, on_query))
+        qbl = self.session.declare_queryable(key, self._z.handlers.RingChannel(capacity))
+        self._entities.append(qbl)
+        self._pump(qbl.handler, inbox, _incoming_query, f"bus-qbl {key}")
         return inbox
+
+    def _pump(self, handler: Any, inbox: Inbox, convert: Callable[[Any], Any], name: str) -> None:
+        """Move what Zenoh's native ring ``handler`` holds into ``inbox``, in a thread of its own.
+
+        Zenoh's network thread only pushes into the native ring, which drops the oldest when
+        full and never takes the GIL, so a flooded key cannot hold up the samples of other
+        keys behind it. (A Python callback runs in a thread of its own behind a bounded
+        channel: when a flooded key's callback fell behind, the network thread waited on it,
+        and an e-stop on the same link arrived up to 200 ms late; docs/faults.md.) The thread
+        ends when the entity is undeclared: ``recv`` raises once the ring is closed and empty."""
+        zerror = self._z.ZError
+
+        def run() -> None:
+            while True:
+                try:
+                    item = handler.recv()  # blocks with the GIL released
+                except zerror:
+                    return
+                try:
+                    inbox.put(convert(item))
+                except Exception:  # one bad sample must not stop the key's delivery
+                    log.exception("%s: dropped a sample that could not be taken", name)
+
+        pump = threading.Thread(target=run, name=name, daemon=True)
+        pump.start()
+        self._pumps.append(pump)
 
     def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Reply:
         replies = self.session.get(key, payload=codec.encode(request), timeout=timeout_s)
@@ -325,6 +363,14 @@ class ZenohBus:
                 ent.undeclare()
             except Exception as exc:  # already undeclared by session teardown
                 log.debug("undeclare failed: %s", exc)
+        # the pumps end once their entity is undeclared; one still inside Zenoh when the
+        # interpreter finalises would abort the process (SIGABRT), so wait for them here
+        for pump in self._pumps:
+            if pump is threading.current_thread():
+                continue
+            pump.join(timeout=PUMP_JOIN_S)
+            if pump.is_alive():
+                log.warning("%s did not end within %.0f s of the undeclare", pump.name, PUMP_JOIN_S)
         self.session.close()
 
 

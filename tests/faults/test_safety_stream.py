@@ -3,8 +3,9 @@
 robot_io runs in this process on its own Zenoh session (the kinematic backend, paced at real
 time), a servo stand-in streams twists from a second session, and a third session floods the
 robot_io process. In the robot_io process another consumer is *stalled*: its subscriptions
-(every key, and the flooded key) are never drained. Because ``common.bus`` hands every sample
-off to a bounded ring in the callback, the stalled consumer only loses its own old samples:
+(every key, and the flooded key) are never drained. Because ``common.bus`` takes every sample
+into Zenoh's native ring (no Python on Zenoh's network thread) and a thread per key moves it on
+to a bounded inbox, the stalled consumer only loses its own old samples:
 
 - the twist stream (robot_io's heartbeat from servo) keeps being accepted, the watchdog never
   trips, and robot state keeps flowing;
@@ -63,7 +64,8 @@ class Rig:
 
     def flood_then_estop(self, after: int, size: int = 4096) -> int:
         """Flood ``FLOOD_KEY`` from another process; after ``after`` messages it publishes an
-        e-stop on the same link and floods on. Returns the robot time the e-stop was sent at."""
+        e-stop on the same link and floods on. Returns the robot time the e-stop was sent at
+        (the flooder's view of the robot clock)."""
         self.flooder = subprocess.Popen(
             [sys.executable, "-m", "drs_scan.cli", "--log-level", "WARNING", "--connect", self.endpoint, "fault",
              "flood", "--key", FLOOD_KEY, "--count", str(10**8), "--size", str(size), "--estop-after", str(after)],
@@ -72,7 +74,9 @@ class Rig:
         assert self.flooder.stdout is not None
         line = self.flooder.stdout.readline()  # written once the e-stop is published
         assert line, "the flooder died before sending its e-stop"
-        return int(json.loads(line)["estop_sent_robot_ns"])
+        sent = json.loads(line)
+        assert sent["after"] == after, sent
+        return int(sent["estop_sent_robot_ns"])
 
     def close(self) -> None:
         if self.flooder is not None and self.flooder.poll() is None:
@@ -114,8 +118,9 @@ def test_estop_and_heartbeat_get_through_while_a_consumer_in_the_robot_io_proces
     assert len(during) > 10 and all(s.mode == RobotMode.SERVO for s in during)
     assert not any("watchdog" in s.faults for s in during)
     assert rig.svc.safety.accepted - accepted0 >= len(during) // 10 // 2  # twists at 50 Hz vs states at 200 Hz
-    # the stalled consumer really was stalled: it kept only its last samples
-    assert stalled[1].received > 1000 and stalled[1].dropped == stalled[1].received - 1
+    # the stalled consumer really was stalled: it kept only its last samples (the rest of the
+    # 20 000 were dropped before its inbox, in Zenoh's native ring)
+    assert stalled[1].received > 100 and stalled[1].dropped == stalled[1].received - 1
     assert len(stalled[1].drain()) == 1
     assert stalled[0].dropped > 0
     for name, value in (("estop_latency_ms", latency_ms), ("stop_after_latch_ms", (stopped - latched.stamp_ns) / MS),

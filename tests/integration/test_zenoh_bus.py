@@ -46,3 +46,35 @@ def test_pub_sub_query_liveliness(zenoh_pair) -> None:
     wait_for(watch.alive, 10, what="token seen")
     token.undeclare()
     wait_for(lambda: not watch.alive(), 10, what="token gone")
+
+
+def test_an_undrained_flooded_key_keeps_only_its_newest_and_holds_up_no_other_key(zenoh_pair) -> None:
+    """Samples land in Zenoh's native ring and a thread per key pumps them to the inbox: a key
+    nobody drains loses its old samples, another key's samples keep arriving during the flood,
+    and the pump threads end with the session."""
+    a, b, _ = zenoh_pair
+    stalled = b.subscribe("drs/flood/junk", capacity=1)
+    other = b.subscribe("drs/robot/estop")
+
+    def publish_until_seen() -> bool:
+        a.publish("drs/robot/estop", b"ping", QoS.CONTROL)
+        return other.recv(timeout_s=0.1) is not None
+
+    wait_for(publish_until_seen, 10, what="the other key delivered")
+    other.drain()
+    for i in range(20_000):
+        a.publish("drs/flood/junk", i.to_bytes(4, "little") + b"\xa5" * 4092)
+        if i % 5000 == 4999:  # mid-flood, on another key
+            a.publish("drs/robot/estop", i.to_bytes(4, "little"), QoS.CONTROL)
+    got = [int.from_bytes(r.payload, "little") for r in
+           (wait_for(lambda: other.recv(timeout_s=0.1), 10, what=f"other key sample {n}") for n in range(4))]
+    assert got == [4999, 9999, 14999, 19999]
+    wait_for(lambda: stalled.received > 0 and stalled.dropped == stalled.received - 1, 10, what="flood taken in")
+    newest = wait_for(lambda: stalled.latest(), 10, what="the flood's newest sample")
+    assert int.from_bytes(newest.payload[:4], "little") <= 19_999
+
+    names = {"bus-sub drs/flood/junk", "bus-sub drs/robot/estop"}
+    pumps = [t for t in threading.enumerate() if t.name in names]
+    assert {t.name for t in pumps} == names
+    b.close()
+    assert not any(t.is_alive() for t in pumps), "closing the bus leaves its pump threads running"
