@@ -306,3 +306,15 @@ def test_threads_run_end_to_end_on_a_fake_bus() -> None:
     got = [codec.decode(r.payload, Features) for r in feats.drain()]
     assert got[-1].tip_valid and abs(got[-1].tip_px[0] - 320) < 1e-6
     assert codec.decode(heights.drain()[-1].payload, Height).height_mm == pytest.approx(1.0)
+
+
+def test_gaps_in_a_cameras_sequence_numbers_count_as_missed_frames(svc_bus) -> None:
+    """Frames dropped before perception (the bus's rings, the network) show as gaps in the camera's
+    sequence numbers; a sequence that starts again (robot_io restarted) is not a gap."""
+    svc, _ = svc_bus
+    for k, seq in enumerate([0, 1, 2, 5, 6, 0, 1, 4]):
+        svc.handle_frame("scene", Received(KEYS.camera_scene, scene_payload((k + 1) * 33 * MS, 300, seq=seq)))
+    stats = svc.stats()
+    assert stats["scene_frames"] == 8
+    assert stats["scene_missed"] == 2 + 2
+    assert "wrist_missed" not in stats
