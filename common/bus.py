@@ -366,8 +366,6 @@ class ZenohBus:
         # the pumps end once their entity is undeclared; one still inside Zenoh when the
         # interpreter finalises would abort the process (SIGABRT), so wait for them here
         for pump in self._pumps:
-            if pump is threading.current_thread():
-                continue
             pump.join(timeout=PUMP_JOIN_S)
             if pump.is_alive():
                 log.warning("%s did not end within %.0f s of the undeclare", pump.name, PUMP_JOIN_S)

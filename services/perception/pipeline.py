@@ -295,7 +295,8 @@ class Pipeline:
             fine = decode(self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device)), spec.head_stride)[
                 0
             ]
-            first_conf = fine.conf if k == 0 else first_conf
+            if k == 0:
+                first_conf = fine.conf
             if fine.conf < self.tip_conf_threshold:
                 break
             new = (fine.point[0] + x0, fine.point[1] + y0)
