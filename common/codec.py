@@ -214,10 +214,18 @@ def to_jsonable(msg: Any) -> dict[str, Any]:
 
 class DecodeCounter:
     """Decodes with logging and counting instead of raising: a malformed message never crashes
-    the caller. ``counts`` maps key expression → number of rejected payloads."""
+    the caller. ``counts`` maps key expression → number of rejected payloads.
+
+    It also counts the messages that never arrived: ``missed`` maps key expression → the gaps in
+    the sequence numbers (``seq``) of what was decoded on it, per publisher (a message's
+    ``source`` field where it has one). Wherever a message was lost (a full ring in the bus, an
+    inbox, the network), the next one's ``seq`` shows it. A ``seq`` that does not go up (a
+    duplicate, or a publisher that restarted from 0) is not a gap and restarts the count."""
 
     def __init__(self, logger: logging.Logger | None = None) -> None:
         self.counts: Counter[str] = Counter()
+        self.missed: Counter[str] = Counter()
+        self._last_seq: dict[tuple[str, str], int] = {}
         self._log = logger or log
         self._lock = threading.Lock()
 
@@ -235,11 +243,25 @@ class DecodeCounter:
             self._log.warning("rejected payload #%d on %s: %s", n, key, reason)
 
     def decode(self, key: str, payload: bytes, expected: type[T], *, text_ok: bool = False) -> T | None:
-        """Decode ``payload`` received on ``key`` as ``expected``; None (logged, counted) if bad."""
+        """Decode ``payload`` received on ``key`` as ``expected``; None (logged, counted) if bad.
+        A decoded message with a ``seq`` updates ``missed``."""
         try:
-            if text_ok:
-                return decode_text_or_msgpack(payload, expected)
-            return decode(payload, expected)
+            msg = decode_text_or_msgpack(payload, expected) if text_ok else decode(payload, expected)
         except DecodeError as exc:
             self.reject(key, str(exc))
             return None
+        self.track(key, msg)
+        return msg
+
+    def track(self, key: str, msg: Any) -> None:
+        """Update ``missed`` with a message received on ``key`` and decoded elsewhere (messages
+        without an integer ``seq`` are ignored)."""
+        seq = getattr(msg, "seq", None)
+        if not isinstance(seq, int):
+            return
+        stream = (key, str(getattr(msg, "source", "")))
+        with self._lock:
+            last = self._last_seq.get(stream)
+            if last is not None and seq > last + 1:
+                self.missed[key] += seq - last - 1
+            self._last_seq[stream] = seq

@@ -141,12 +141,12 @@ class McapLog:
             raise McapLogError(f"cannot create recording {self.path}: {exc}") from exc
         self._w = Writer(self._f, use_chunking=False, compression=CompressionType.NONE)
         self._w.start(profile=profile, library=library)
-        if metadata:
-            self._w.add_metadata("session", {str(k): str(v) for k, v in metadata.items()})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._fsync = fsync
         self.count = 0
+        if metadata:
+            self.add_metadata("session", metadata)
         self._flush()
 
     def _flush(self) -> None:
@@ -185,6 +185,16 @@ class McapLog:
         stamp = getattr(msg, "stamp_ns", None)
         self.write(topic, cls.SCHEMA, _schema_of(cls), message_json(msg), log_time_ns=log_time_ns,
                    publish_time_ns=stamp if isinstance(stamp, int) and stamp > 0 else None)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Write one MCAP metadata record ``name`` (string → string) and flush it."""
+        if self._f.closed:
+            raise McapLogError(f"recording {self.path} is closed")
+        try:
+            self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+            self._flush()
+        except OSError as exc:
+            raise McapLogError(f"cannot write to {self.path}: {exc}") from exc
 
     def close(self) -> None:
         """Write the summary and footer (a file that never gets here is still readable)."""

@@ -94,14 +94,29 @@ class Recorder:
             n += self._write_image(rx.key, rx.payload, rx.wall_ns)
         return n
 
+    def close(self) -> None:
+        """Write what the recording lacks as its ``recorder`` metadata record (``messages``
+        written; per key, as JSON, ``malformed`` payloads and ``missed`` messages: gaps in the
+        publishers' sequence numbers, lost before they reached the recorder), then close the file."""
+        if self.out.closed:
+            return
+        self.out.add_metadata("recorder", {
+            "messages": str(self.out.count),
+            "malformed": json.dumps(dict(self.decoder.counts), sort_keys=True),
+            "missed": json.dumps(dict(self.decoder.missed), sort_keys=True),
+        })
+        self.out.close()
+
     def _decode(self, key: str, payload: bytes) -> object | None:
         try:
             if key == self.target_key:  # people type targets as JSON
                 return codec.decode_text_or_msgpack(payload, Target)
-            return codec.decode(payload)
+            msg = codec.decode(payload)
         except codec.DecodeError as exc:
             self.decoder.reject(key, str(exc))
             return None
+        self.decoder.track(key, msg)
+        return msg
 
     def _write_image(self, key: str, payload: bytes, wall_ns: int) -> int:
         img = self.decoder.decode(key, payload, Image)
@@ -148,8 +163,9 @@ def run(cfg: RecorderConfig, bus_cfg: BusConfig, stop: threading.Event | None = 
                     stop.wait(0.02)
             rec.poll()
         finally:
-            rec.out.close()
-            log.info("recorded %d messages to %s (%d malformed)", rec.out.count, rec.out.path, rec.decoder.total)
+            rec.close()
+            log.info("recorded %d messages to %s (%d malformed, %d never arrived: %s)", rec.out.count,
+                     rec.out.path, rec.decoder.total, sum(rec.decoder.missed.values()), dict(rec.decoder.missed))
     return 0
 
 

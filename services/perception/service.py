@@ -169,7 +169,6 @@ class PerceptionService:
         self.features_out = Emitter(bus, keys.features, gap)
         self.height_out = Emitter(bus, keys.height, gap)
         self._last_stamp: dict[str, int] = {}
-        self._last_seq: dict[str, int] = {}
         self._tip_conf = 0.0
         self._light_area = 0.0
         self._tip_hint: tuple[int, tuple[float, float]] | None = None
@@ -222,6 +221,7 @@ class PerceptionService:
             "rejected": self.decoder.total,
             "late": self.features_out.late + self.height_out.late,
             "inbox_dropped": self.scene_in.dropped + self.wrist_in.dropped,
+            "missed_messages": dict(self.decoder.missed),
         }
 
     # ------------------------------------------------------------------ pumps
@@ -238,21 +238,11 @@ class PerceptionService:
         if frame is None:
             return
         self.counts[f"{camera}_frames"] += 1
-        self._count_missed(camera, frame.seq)
         slot = self.scene_slot if camera == "scene" else self.wrist_slot
         replaced = slot.put(frame)
         if replaced is not None:
             self.counts[f"{camera}_skipped"] += 1
             self._publish(camera, replaced.stamp_ns, predicted=True)
-
-    def _count_missed(self, camera: str, seq: int) -> None:
-        """Count the frames the camera published that never reached this service (``<camera>_missed``:
-        gaps in its sequence numbers, wherever the frames were dropped, the bus's rings included).
-        A sequence number that goes back (robot_io restarted) starts the count afresh."""
-        last = self._last_seq.get(camera)
-        if last is not None and seq > last + 1:
-            self.counts[f"{camera}_missed"] += seq - last - 1
-        self._last_seq[camera] = seq
 
     def _decode(self, camera: str, item: Received) -> Frame | None:
         img = self.decoder.decode(item.key, item.payload, Image)

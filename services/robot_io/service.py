@@ -425,7 +425,8 @@ class RobotIoService:
             "estop_reason": self.safety.estop_reason, "protective_stop": self.safety.pstop is not None,
             "servo_alive": self.safety.servo_alive, "tip_pos_m": pos.tolist(), "sample_id": self.sample_id,
             "accepted_twists": self.safety.accepted, "rejected_twists": dict(self.safety.rejected),
-            "decode_errors": dict(self.decode_errors.counts), "handheld": hh, "seed": self.seed,
+            "decode_errors": dict(self.decode_errors.counts),
+            "missed_messages": dict(self.decode_errors.missed), "handheld": hh, "seed": self.seed,
             "steps": self.steps, "real_time_factor": self.achieved_rtf,
             "condition_number": self.last_resolution.condition,
         }

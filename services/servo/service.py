@@ -216,6 +216,7 @@ class ServoService:
             "jacobian": ctl.estimator.method,
             "twists": self.twist_seq,
             "rejected_payloads": dict(self.decoder.counts),
+            "missed_messages": dict(self.decoder.missed),
             "robot_alive": ctl.robot_alive,
             "implausible_stamps": ctl.implausible,
             "active": ctl.stage in ACTIVE,

@@ -391,6 +391,7 @@ class SpectroService:
             "integration_time_us": self.spectrometer.integration_time_us(), "rate_hz": self.cfg.rate_hz,
             "calibrated": self.calibrated, "calibration": self.store.status(),
             "counters": asdict(self.counters), "rejected": dict(self.decoder.counts),
+            "missed_messages": dict(self.decoder.missed),
             "recording": str(self.recorder.path) if self.recorder is not None else "",
             "robot_clock_ns": self.clock.now_ns(),
         }

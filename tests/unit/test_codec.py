@@ -104,6 +104,29 @@ def test_decode_counter_counts_and_never_raises() -> None:
     assert dc.counts["k"] == 1 and dc.total == 1
 
 
+def _twist(seq: int, source: str = "servo") -> bytes:
+    return codec.encode(schemas.Twist(10 + seq, seq, [0.0, 0.0, 0.0], source))
+
+
+def test_decode_counter_counts_gaps_in_each_publishers_sequence_numbers() -> None:
+    """Messages lost anywhere before the decoder show as gaps in ``seq``, per key and per
+    ``source``; a duplicate or a publisher restarting from 0 is not a gap; a malformed payload
+    and a message without ``seq`` leave the count alone."""
+    dc = codec.DecodeCounter()
+    for seq in (0, 1, 4, 4, 5, 0, 1, 3):  # gaps 1->4 (2), 1->3 (1); 5->0 is a restart
+        assert dc.decode("a", _twist(seq), schemas.Twist) is not None
+    for seq in (7, 9):  # another publisher on the same key: its own sequence
+        dc.decode("a", _twist(seq, source="cli"), schemas.Twist)
+    dc.decode("b", _twist(0), schemas.Twist)
+    dc.decode("b", b"garbage", schemas.Twist)
+    dc.decode("b", _twist(1), schemas.Twist)
+    dc.decode("b", codec.encode(EXAMPLES[6]), schemas.Target)  # no seq
+    dc.track("c", schemas.Height(0, 3, 0.0, 0.1, True))
+    dc.track("c", schemas.Height(0, 10, 0.0, 0.1, True))
+    assert dc.missed == {"a": 2 + 1 + 1, "c": 6}
+    assert dc.counts == {"b": 1}
+
+
 @given(st.binary(max_size=256))
 def test_fuzz_random_bytes_never_escape_decode_error(data: bytes) -> None:
     with contextlib.suppress(DecodeError):

@@ -316,5 +316,4 @@ def test_gaps_in_a_cameras_sequence_numbers_count_as_missed_frames(svc_bus) -> N
         svc.handle_frame("scene", Received(KEYS.camera_scene, scene_payload((k + 1) * 33 * MS, 300, seq=seq)))
     stats = svc.stats()
     assert stats["scene_frames"] == 8
-    assert stats["scene_missed"] == 2 + 2
-    assert "wrist_missed" not in stats
+    assert stats["missed_messages"] == {KEYS.camera_scene: 2 + 2}

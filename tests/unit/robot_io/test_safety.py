@@ -269,3 +269,15 @@ def test_malformed_and_bad_twists_are_counted_never_crash():
     status = rig.svc._cmd_status({})
     assert status["rejected_twists"] == {"non_finite": 1, "too_large": 1, "duplicate": 1}
     assert status["decode_errors"] == {rig.keys.twist: 2, rig.keys.estop: 1}
+
+
+def test_twists_lost_on_the_way_show_in_the_status_and_the_next_one_is_still_taken():
+    rig = make_rig()
+    rig.twist([0.001, 0.0, 0.0], seq=0)
+    rig.twist([0.001, 0.0, 0.0], seq=1)
+    rig.step(1)
+    rig.twist([0.001, 0.0, 0.0], seq=5)  # 2, 3 and 4 never arrived
+    rig.step(1)
+    status = rig.svc._cmd_status({})
+    assert status["missed_messages"] == {rig.keys.twist: 3}
+    assert status["accepted_twists"] == 3 and status["rejected_twists"] == {}

@@ -175,6 +175,7 @@ def test_status_query_answers_a_snapshot() -> None:
     reply = result["reply"]
     assert reply.ok and reply.data["status"]["stage"] == Stage.IDLE
     assert reply.data["jacobian"] == "analytic" and reply.data["robot_alive"] is True
+    assert reply.data["missed_messages"] == {}  # the plant's streams arrive whole on the fake bus
 
 
 def test_status_keeps_flowing_without_a_robot_clock() -> None:
