@@ -277,6 +277,12 @@ def read_records(path: str | Path) -> tuple[list[Any], bool]:
 def read_messages(path: str | Path, topics: set[str] | None = None) -> Iterator[RecordedMessage]:
     """Every complete message of an MCAP file, in file order (see :func:`read_records`)."""
     records, _ = read_records(path)
+    return messages_of(records, topics)
+
+
+def messages_of(records: list[Any], topics: set[str] | None = None) -> Iterator[RecordedMessage]:
+    """The messages among ``records`` (from :func:`read_records`), in file order; only those
+    on ``topics`` if given."""
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     for rec in records:

@@ -151,6 +151,24 @@ def metrics_table(rec: LineRecord, result: TrialResult | None) -> list[str]:
     return ["| metric | value |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
 
 
+def recording_completeness(session: Session) -> str:
+    """One line on what the recording lacks: messages that never reached the recorder (gaps in
+    the publishers' sequence numbers, by key), malformed payloads, a file cut short."""
+    meta = session.metadata.get("recorder")
+    if meta is None:
+        return ("The recorder did not close this file (killed, or still recording): "
+                "it has no count of the messages that never reached it.")
+    missed = json.loads(meta.get("missed", "{}"))
+    malformed = json.loads(meta.get("malformed", "{}"))
+
+    def by_key(counts: dict[str, int]) -> str:
+        return ", ".join(f"`{k}` {n}" for k, n in sorted(counts.items())) if counts else "none"
+
+    text = (f"Recorded {meta.get('messages', '?')} messages; never reached the recorder: "
+            f"{by_key(missed)}; malformed: {by_key(malformed)}.")
+    return text if session.complete else text + " The file is cut short after its last whole message."
+
+
 def _mean(a: np.ndarray) -> float:
     return float(a.mean()) if a.size else float("nan")
 
@@ -170,7 +188,7 @@ def write_report(recording: str | Path, out_dir: str | Path, h_star_mm: dict[str
     out.mkdir(parents=True, exist_ok=True)
     session = load_session(recording)
     lines = lines_of(session)
-    md = [f"# {title}", "", f"Recording: `{recording}`", ""]
+    md = [f"# {title}", "", f"Recording: `{recording}`. {recording_completeness(session)}", ""]
     results = []
     for rec in lines:
         stem = rec.line_id or "line"

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from common.keys import Keys
-from common.mcap_log import read_messages
+from common.mcap_log import messages_of, read_metadata, read_records
 
 from .metrics import TrialSeries
 
@@ -31,6 +31,10 @@ class Session:
 
     by_topic: dict[str, list[dict[str, Any]]] = field(default_factory=lambda: defaultdict(list))
     first_scene_jpeg: bytes | None = None
+    complete: bool = True
+    """False for a file cut short (its writer killed): read up to its last whole message."""
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    """The file's metadata records by name (``session``, and ``recorder`` once it closed)."""
 
     def topic(self, key: str) -> list[dict[str, Any]]:
         return self.by_topic.get(key, [])
@@ -39,8 +43,9 @@ class Session:
 def load_session(path: str | Path, keys: Keys | None = None) -> Session:
     """Read a session recording (a file cut short is read up to its last complete message)."""
     keys = keys or Keys()
-    s = Session()
-    for m in read_messages(path):
+    records, complete = read_records(path)
+    s = Session(complete=complete, metadata=read_metadata(records))
+    for m in messages_of(records):
         if m.topic.startswith(f"{keys.prefix}/camera/"):
             if m.topic == keys.camera_scene and s.first_scene_jpeg is None:
                 s.first_scene_jpeg = base64.b64decode(m.json()["data"])

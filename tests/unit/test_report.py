@@ -14,7 +14,7 @@ from drs_scan.recorder import COMPRESSED_IMAGE_SCHEMA, compressed_image_json
 from drs_scan.report import write_report
 
 
-def _record(path, earlier_epoch: bool = False) -> None:
+def _record(path, earlier_epoch: bool = False, recorder_meta: dict[str, str] | None = None) -> None:
     """A session: scene frame, target, 10 s of truth/status/features/spectra. With
     ``earlier_epoch``, first 12 s of a robot clock that was then reset (twin reset): junk truth,
     features and robot states with stamps that overlap the line's."""
@@ -56,6 +56,8 @@ def _record(path, earlier_epoch: bool = False) -> None:
                 wl = np.linspace(468, 720, 50)
                 rec.write_message(k.spectrum, Spectrum(t_ns, i, wl, 0.3 + 0.01 * np.sin(wl / 20), 0.3, "scan",
                                                        "L1", pos, 20000, "sim"), log_time_ns=log0 + i)
+        if recorder_meta is not None:
+            rec.add_metadata("recorder", recorder_meta)
 
 
 @pytest.mark.parametrize("earlier_epoch", [False, True], ids=["one-epoch", "after-a-twin-reset"])
@@ -71,3 +73,21 @@ def test_report_from_recording(tmp_path, earlier_epoch: bool) -> None:
     assert abs(metrics["approach_time_s"]["median"] - 2.0) < 0.11
     assert abs(metrics["track_err_px"]["tip"]["mean"] - 1.0) < 1e-6
     assert abs(metrics["speed_mm_s"]["mean"] - 5.0) < 0.1
+
+
+def test_report_says_what_the_recording_lacks(tmp_path) -> None:
+    """The recorder's closing record (messages lost before it, malformed payloads) is quoted;
+    a file without it (recorder killed) says it has no count; a file cut short says so."""
+    _record(tmp_path / "a.mcap", recorder_meta={"messages": "2345", "missed": '{"drs/camera/scene": 3}',
+                                                 "malformed": "{}"})
+    text = write_report(tmp_path / "a.mcap", tmp_path / "ra").read_text()
+    assert "Recorded 2345 messages; never reached the recorder: `drs/camera/scene` 3; malformed: none." in text
+    _record(tmp_path / "b.mcap")
+    data = (tmp_path / "b.mcap").read_bytes()
+    (tmp_path / "b.mcap").write_bytes(data[: len(data) // 2])  # killed mid-session: no footer
+    text = write_report(tmp_path / "b.mcap", tmp_path / "rb").read_text()
+    assert "The recorder did not close this file" in text
+    data = (tmp_path / "a.mcap").read_bytes()
+    (tmp_path / "a.mcap").write_bytes(data[:-8])  # the closing magic lost
+    text = write_report(tmp_path / "a.mcap", tmp_path / "rc").read_text()
+    assert "`drs/camera/scene` 3" in text and "cut short after its last whole message" in text
