@@ -55,19 +55,31 @@ class Received:
 
 class Inbox:
     """Bounded, thread-safe ring of received samples: when full, the oldest is dropped
-    (``dropped`` counts them). ``put`` never blocks, so it is safe inside a Zenoh callback."""
+    (``dropped`` counts them). ``put`` never blocks, so it is safe inside a Zenoh callback.
 
-    def __init__(self, capacity: int = 64) -> None:
+    With a ``handler``, nothing is queued: ``put`` counts the item and calls ``handler(item)``
+    in the delivering thread (the bus's pump for that key), until :meth:`close`. A subscriber
+    that would only move each sample on from its own thread saves that thread's wake-up."""
+
+    def __init__(self, capacity: int = 64, handler: Callable[[Any], None] | None = None) -> None:
         if capacity < 1:
             raise ValueError("capacity must be >= 1")
         self._q: collections.deque[Any] = collections.deque(maxlen=capacity)
         self._cv = threading.Condition()
+        self._handler = handler
         self.dropped = 0
         self.received = 0
         self.closed = False
 
     def put(self, item: Any) -> None:
-        """Hand one item off (non-blocking)."""
+        """Hand one item off (non-blocking; with a handler, as long as the handler takes)."""
+        if self._handler is not None:
+            with self._cv:
+                if self.closed:
+                    return
+                self.received += 1
+            self._handler(item)
+            return
         with self._cv:
             if len(self._q) == self._q.maxlen:
                 self.dropped += 1
@@ -162,8 +174,9 @@ class Bus(Protocol):
     def publish(self, key: str, msg: Any, qos: QoS = QoS.DATA) -> None:
         """Publish a message dataclass (or raw bytes) on ``key``."""
 
-    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
-        """Receive samples matching ``key`` into a ring of ``capacity`` (latest wins)."""
+    def subscribe(self, key: str, capacity: int = 64, handler: Callable[[Received], None] | None = None) -> Inbox:
+        """Receive samples matching ``key`` into a ring of ``capacity`` (latest wins); with a
+        ``handler``, call it with each sample in the bus's delivery thread instead (:class:`Inbox`)."""
 
     def queryable(self, key: str, capacity: int = 16) -> Inbox:
         """Receive :class:`IncomingQuery` items for ``key``; the service answers each."""
@@ -287,8 +300,8 @@ class ZenohBus:
     def publish(self, key: str, msg: Any, qos: QoS = QoS.DATA) -> None:
         self._publisher(key, qos).put(_payload_bytes(msg))
 
-    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
-        inbox = Inbox(capacity)
+    def subscribe(self, key: str, capacity: int = 64, handler: Callable[[Received], None] | None = None) -> Inbox:
+        inbox = Inbox(capacity, handler)
         sub = self.session.declare_subscriber(key, self._z.handlers.RingChannel(capacity))
         self._entities.append(sub)
         self._pump(sub.handler, inbox, _received, f"bus-sub {key}")
@@ -414,8 +427,8 @@ class FakeBus:
         self.published.append((key, data))
         self.hub.deliver(key, data)
 
-    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
-        inbox = Inbox(capacity)
+    def subscribe(self, key: str, capacity: int = 64, handler: Callable[[Received], None] | None = None) -> Inbox:
+        inbox = Inbox(capacity, handler)
         self.hub.subs.append((key, inbox))
         return inbox
 

@@ -31,7 +31,7 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,7 +40,7 @@ import msgpack
 import numpy as np
 
 from common import codec
-from common.bus import Bus, FakeBus, Inbox, IncomingQuery, LivelinessWatch, QoS, key_matches
+from common.bus import Bus, FakeBus, Inbox, IncomingQuery, LivelinessWatch, QoS, Received, key_matches
 from common.clock import NS_PER_MS, NS_PER_S
 from common.errors import DrsError
 from common.keys import Keys
@@ -338,8 +338,8 @@ class DelayingBus:
             self.inner.publish(key, data, qos)
             self.sent += 1
 
-    def subscribe(self, key: str, capacity: int = 64) -> Inbox:
-        return self.inner.subscribe(key, capacity)
+    def subscribe(self, key: str, capacity: int = 64, handler: Callable[[Received], None] | None = None) -> Inbox:
+        return self.inner.subscribe(key, capacity, handler)
 
     def queryable(self, key: str, capacity: int = 16) -> Inbox:
         return self.inner.queryable(key, capacity)

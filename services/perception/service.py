@@ -1,10 +1,11 @@
 """The perception service: camera images in, :class:`Features` and :class:`Height` out.
 
-Threads (callbacks only fill capacity-1 inboxes, latest frame wins):
+Threads (the bus keeps one frame per camera in Zenoh's native ring, latest frame wins):
 
-- two *pumps* (scene, wrist) decode and check each frame, advance the robot clock, and put it in
-  a one-frame slot for inference. A frame replaced in its slot before inference took it is one
-  the networks could not keep up with: the pump publishes the filter's prediction for its stamp
+- the bus's two delivery threads (scene, wrist) decode and check each frame (:meth:`handle_frame`),
+  advance the robot clock, and put it in a one-frame slot for inference. A frame replaced in its
+  slot before inference took it is one the networks could not keep up with: the delivery thread
+  publishes the filter's prediction for its stamp
   instead (``predicted=True``), so outputs keep the camera's 30 Hz of robot time;
 - one *inference* thread runs the networks on the newest frames, updates the Kalman filters and
   publishes the filtered estimate with the source image's stamp.
@@ -29,7 +30,7 @@ from typing import Any, TypedDict
 import cv2
 import numpy as np
 
-from common.bus import Bus, BusConfig, Inbox, QoS, Received, ZenohBus
+from common.bus import Bus, BusConfig, QoS, Received, ZenohBus
 from common.clock import NS_PER_S
 from common.codec import DecodeCounter
 from common.keys import Keys
@@ -129,8 +130,6 @@ class PerceptionService:
 
     def __init__(self, cfg: PerceptionConfig, bus: Bus, estimator: Estimator, keys: Keys) -> None:
         self.cfg, self.bus, self.estimator, self.keys = cfg, bus, estimator, keys
-        self.scene_in = bus.subscribe(keys.camera_scene, capacity=1)
-        self.wrist_in = bus.subscribe(keys.camera_wrist, capacity=1)
         self.token = bus.declare_token(keys.alive("perception"))
         self.decoder = DecodeCounter(log)
         self.counts: Counter[str] = Counter()
@@ -179,26 +178,28 @@ class PerceptionService:
         self._wrist_hold_ns = int(1.5 * NS_PER_S / cfg.publish_hz)
         self._stats_rate = StampRate(1.0 / cfg.stats_period_s)
         self._stop = threading.Event()
+        self._taking = threading.Event()
+        """Set between :meth:`start` and :meth:`stop`: frames delivered outside are ignored."""
         self._threads: list[threading.Thread] = []
+        # frames are decoded in the bus's delivery thread, straight into their slots (a thread of
+        # perception's own to move them on would be one more wake-up per frame)
+        self.scene_in = bus.subscribe(keys.camera_scene, capacity=1, handler=self._on_scene)
+        self.wrist_in = bus.subscribe(keys.camera_wrist, capacity=1, handler=self._on_wrist)
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> PerceptionService:
-        """Start the pump and inference threads."""
-        targets = [
-            ("scene-pump", lambda: self._pump(self.scene_in, "scene")),
-            ("wrist-pump", lambda: self._pump(self.wrist_in, "wrist")),
-            ("inference", self._infer_loop),
-        ]
-        for name, fn in targets:
-            t = threading.Thread(target=fn, name=f"perception-{name}", daemon=True)
-            t.start()
-            self._threads.append(t)
+        """Start taking frames and the inference thread."""
+        self._taking.set()
+        t = threading.Thread(target=self._infer_loop, name="perception-inference", daemon=True)
+        t.start()
+        self._threads.append(t)
         log.info("perception running (device %s, %d threads)", self.cfg.device, self.cfg.num_threads)
         return self
 
     def stop(self) -> None:
-        """Stop and join the threads."""
+        """Stop taking frames, stop and join the inference thread."""
+        self._taking.clear()
         self._stop.set()
         self.scene_in.close()
         self.wrist_in.close()
@@ -220,20 +221,21 @@ class PerceptionService:
             **self.counts,
             "rejected": self.decoder.total,
             "late": self.features_out.late + self.height_out.late,
-            "inbox_dropped": self.scene_in.dropped + self.wrist_in.dropped,
             "missed_messages": dict(self.decoder.missed),
         }
 
-    # ------------------------------------------------------------------ pumps
+    # ------------------------------------------------------------------ frames in
 
-    def _pump(self, inbox: Inbox, camera: str) -> None:
-        while not self._stop.is_set():
-            item = inbox.recv(timeout_s=0.1)
-            if item is not None:
-                self.handle_frame(camera, item)
+    def _on_scene(self, item: Received) -> None:
+        if self._taking.is_set():
+            self.handle_frame("scene", item)
+
+    def _on_wrist(self, item: Received) -> None:
+        if self._taking.is_set():
+            self.handle_frame("wrist", item)
 
     def handle_frame(self, camera: str, item: Received) -> None:
-        """Decode, check and queue one received frame (pump side)."""
+        """Decode, check and queue one received frame (in the bus's delivery thread)."""
         frame = self._decode(camera, item)
         if frame is None:
             return

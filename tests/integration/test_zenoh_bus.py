@@ -48,6 +48,35 @@ def test_pub_sub_query_liveliness(zenoh_pair) -> None:
     wait_for(lambda: not watch.alive(), 10, what="token gone")
 
 
+def test_a_handler_subscription_runs_in_the_keys_pump_thread(zenoh_pair) -> None:
+    """With a handler, each sample is handed on in the bus's pump thread for that key (no
+    inbox queue in between), in order, and a handler that raises loses only its own sample."""
+    a, b, _ = zenoh_pair
+    got: list[tuple[int, str]] = []
+
+    def handler(rx) -> None:
+        h = codec.decode(rx.payload, Height)
+        if h.seq == 3:
+            raise ValueError("a bad sample")
+        got.append((h.seq, threading.current_thread().name))
+
+    inbox = b.subscribe("drs/perception/height", capacity=4, handler=handler)
+    probe = b.subscribe("drs/perception/height")
+
+    def publish_until_seen() -> bool:
+        a.publish("drs/perception/height", Height(0, 0, 0.0, 0.1, True))
+        return probe.recv(timeout_s=0.1) is not None
+
+    wait_for(publish_until_seen, 10, what="subscription live")
+    start = len(got)
+    for k in range(1, 6):
+        a.publish("drs/perception/height", Height(k, k, 0.0, 0.1, True))
+    wait_for(lambda: any(seq == 5 for seq, _ in got), 5, what="last sample handled")
+    assert [seq for seq, _ in got[start:]] == [1, 2, 4, 5]
+    assert {name for _, name in got} == {"bus-sub drs/perception/height"}
+    assert inbox.try_recv() is None
+
+
 def test_an_undrained_flooded_key_keeps_only_its_newest_and_holds_up_no_other_key(zenoh_pair) -> None:
     """Samples land in Zenoh's native ring and a thread per key pumps them to the inbox: a key
     nobody drains loses its old samples, another key's samples keep arriving during the flood,

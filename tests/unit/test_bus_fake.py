@@ -56,3 +56,18 @@ def test_query_reply_and_liveliness() -> None:
     assert watch.alive()
     server.close()
     assert not watch.alive()
+
+
+def test_an_inbox_with_a_handler_hands_each_item_on_at_once_until_closed() -> None:
+    got: list[tuple[str, str]] = []
+    bus = FakeBus()
+    inbox = bus.subscribe("drs/camera/*", capacity=1,
+                          handler=lambda rx: got.append((rx.key, threading.current_thread().name)))
+    for k in range(3):
+        bus.publish("drs/camera/scene", Height(k, k, 0.0, 0.1, True))
+    me = threading.current_thread().name
+    assert got == [("drs/camera/scene", me)] * 3  # in the delivering thread, none dropped
+    assert inbox.received == 3 and inbox.dropped == 0 and inbox.try_recv() is None
+    inbox.close()
+    bus.publish("drs/camera/scene", Height(9, 9, 0.0, 0.1, True))
+    assert len(got) == 3 and inbox.received == 3
