@@ -30,6 +30,13 @@ log = logging.getLogger(__name__)
 
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114])
 
+_GL_LOCK = threading.Lock()
+"""Held by every worker of the process while it makes, uses or frees its OpenGL context: one
+render at a time. With the two cameras' ``mjr_render`` running at once in two threads (each
+with its own context, on Mesa's EGL), robot_io died of SIGSEGV about once in one or two 55-min
+campaigns; faulthandler's dump of the one on 2026-12-20 showed both render threads inside
+``mjr_render`` (docs/twin.md, Rendering)."""
+
 
 @dataclass(frozen=True)
 class VisualParams:
@@ -146,7 +153,8 @@ class RenderWorker:
             self._queue.put(None)
             self._thread.join(timeout=10.0)
         elif self._renderer is not None:
-            self._renderer.close()
+            with _GL_LOCK:
+                self._renderer.close()
             self._renderer = None
 
     # -- worker side
@@ -160,7 +168,8 @@ class RenderWorker:
                 self._run_one(*item)
         finally:
             if self._renderer is not None:
-                self._renderer.close()
+                with _GL_LOCK:
+                    self._renderer.close()
                 self._renderer = None
 
     def _run_one(self, snapshot: RenderSnapshot, segmentation: bool, hidden_groups: tuple[int, ...],
@@ -179,7 +188,6 @@ class RenderWorker:
         return self._renderer
 
     def _render(self, snap: RenderSnapshot, segmentation: bool, hidden_groups: tuple[int, ...] = ()) -> np.ndarray:
-        renderer = self._ensure_renderer()
         if snap.visual.version != self._version:
             snap.visual.apply_to(self._model, self._exposure)
             self._version = snap.visual.version
@@ -195,14 +203,19 @@ class RenderWorker:
             option = mujoco.MjvOption()
             for g in hidden_groups:
                 option.geomgroup[g] = 0
-        renderer.update_scene(d, camera=self._cam_id, scene_option=option)
-        if segmentation:
-            renderer.enable_segmentation_rendering()
-            try:
-                return renderer.render().astype(np.int32)
-            finally:
-                renderer.disable_segmentation_rendering()
-        return renderer.render()
+        with _GL_LOCK:
+            renderer = self._ensure_renderer()
+        renderer.update_scene(d, camera=self._cam_id, scene_option=option)  # CPU only: no GL call
+        if not segmentation:
+            with _GL_LOCK:
+                return renderer.render()
+        renderer.enable_segmentation_rendering()
+        try:
+            with _GL_LOCK:
+                pixels = renderer.render()
+        finally:
+            renderer.disable_segmentation_rendering()
+        return pixels.astype(np.int32)
 
 
 class SimCamera:

@@ -203,3 +203,33 @@ def test_randomize_with_a_glow_range_recolours_the_spot_and_reset_restores_it(tw
     again = twin.light_spot().layout
     assert again is not None
     np.testing.assert_allclose(again.rgba, base.rgba)
+
+
+def test_the_two_cameras_never_render_at_once(twin: MujocoTwin, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both workers render in threads of their own, but one ``mjr_render`` at a time in the
+    process (robot_io died of SIGSEGV with the two cameras inside it at once; docs/twin.md)."""
+    import threading
+
+    import mujoco
+
+    active, most = [0], [0]
+    guard = threading.Lock()
+    real = mujoco.Renderer.render
+
+    def counting_render(self, *args, **kwargs):
+        with guard:
+            active[0] += 1
+            most[0] = max(most[0], active[0])
+        try:
+            threading.Event().wait(0.002)  # widen the window in which an overlap would show
+            return real(self, *args, **kwargs)
+        finally:
+            with guard:
+                active[0] -= 1
+
+    monkeypatch.setattr(mujoco.Renderer, "render", counting_render)
+    for _ in range(20):
+        futures = [twin.cameras["scene"].submit(), twin.cameras["wrist"].submit()]
+        for f in futures:
+            f.result(timeout=30)
+    assert most[0] == 1
