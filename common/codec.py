@@ -220,7 +220,11 @@ class DecodeCounter:
     the sequence numbers (``seq``) of what was decoded on it, per publisher (a message's
     ``source`` field where it has one). Wherever a message was lost (a full ring in the bus, an
     inbox, the network), the next one's ``seq`` shows it. A ``seq`` that does not go up (a
-    duplicate, or a publisher that restarted from 0) is not a gap and restarts the count."""
+    duplicate, or a publisher that restarted from 0), or jumps by more than ``MAX_SEQ_GAP``
+    (no stream loses that much without its receiver noticing otherwise: a corrupt or foreign
+    sequence), is not a gap and restarts the count; a negative ``seq`` is ignored."""
+
+    MAX_SEQ_GAP = 1_000_000
 
     def __init__(self, logger: logging.Logger | None = None) -> None:
         self.counts: Counter[str] = Counter()
@@ -257,11 +261,11 @@ class DecodeCounter:
         """Update ``missed`` with a message received on ``key`` and decoded elsewhere (messages
         without an integer ``seq`` are ignored)."""
         seq = getattr(msg, "seq", None)
-        if not isinstance(seq, int):
+        if not isinstance(seq, int) or seq < 0:
             return
         stream = (key, str(getattr(msg, "source", "")))
         with self._lock:
             last = self._last_seq.get(stream)
-            if last is not None and seq > last + 1:
+            if last is not None and 0 < seq - last - 1 <= self.MAX_SEQ_GAP:
                 self.missed[key] += seq - last - 1
             self._last_seq[stream] = seq

@@ -123,7 +123,9 @@ def test_decode_counter_counts_gaps_in_each_publishers_sequence_numbers() -> Non
     dc.decode("b", codec.encode(EXAMPLES[6]), schemas.Target)  # no seq
     dc.track("c", schemas.Height(0, 3, 0.0, 0.1, True))
     dc.track("c", schemas.Height(0, 10, 0.0, 0.1, True))
-    assert dc.missed == {"a": 2 + 1 + 1, "c": 6}
+    for seq in (-(2**63), 11, 2**63, 2**63 + 2):  # junk: negative ignored, a huge jump restarts
+        dc.track("c", schemas.Height(0, seq, 0.0, 0.1, True))
+    assert dc.missed == {"a": 2 + 1 + 1, "c": 6 + 1}
     assert dc.counts == {"b": 1}
 
 
