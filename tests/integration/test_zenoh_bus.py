@@ -53,26 +53,27 @@ def test_a_handler_subscription_runs_in_the_keys_pump_thread(zenoh_pair) -> None
     inbox queue in between), in order, and a handler that raises loses only its own sample."""
     a, b, _ = zenoh_pair
     got: list[tuple[int, str]] = []
+    handled = threading.Event()
 
     def handler(rx) -> None:
         h = codec.decode(rx.payload, Height)
         if h.seq == 3:
             raise ValueError("a bad sample")
         got.append((h.seq, threading.current_thread().name))
+        handled.set()
 
-    inbox = b.subscribe("drs/perception/height", capacity=4, handler=handler)
-    probe = b.subscribe("drs/perception/height")
+    inbox = b.subscribe("drs/perception/height", capacity=64, handler=handler)  # room for the burst
 
-    def publish_until_seen() -> bool:
+    def publish_until_handled() -> bool:
         a.publish("drs/perception/height", Height(0, 0, 0.0, 0.1, True))
-        return probe.recv(timeout_s=0.1) is not None
+        return handled.wait(0.1)
 
-    wait_for(publish_until_seen, 10, what="subscription live")
+    wait_for(publish_until_handled, 10, what="subscription live")
     start = len(got)
     for k in range(1, 6):
         a.publish("drs/perception/height", Height(k, k, 0.0, 0.1, True))
     wait_for(lambda: any(seq == 5 for seq, _ in got), 5, what="last sample handled")
-    assert [seq for seq, _ in got[start:]] == [1, 2, 4, 5]
+    assert [seq for seq, _ in got[start:] if seq != 0] == [1, 2, 4, 5]  # seq-0 probes may trail
     assert {name for _, name in got} == {"bus-sub drs/perception/height"}
     assert inbox.try_recv() is None
 
