@@ -25,6 +25,7 @@ import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, TypedDict
 
 import cv2
@@ -183,8 +184,8 @@ class PerceptionService:
         self._threads: list[threading.Thread] = []
         # frames are decoded in the bus's delivery thread, straight into their slots (a thread of
         # perception's own to move them on would be one more wake-up per frame)
-        self.scene_in = bus.subscribe(keys.camera_scene, capacity=1, handler=self._on_scene)
-        self.wrist_in = bus.subscribe(keys.camera_wrist, capacity=1, handler=self._on_wrist)
+        self.scene_in = bus.subscribe(keys.camera_scene, capacity=1, handler=partial(self._on_frame, "scene"))
+        self.wrist_in = bus.subscribe(keys.camera_wrist, capacity=1, handler=partial(self._on_frame, "wrist"))
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -226,13 +227,9 @@ class PerceptionService:
 
     # ------------------------------------------------------------------ frames in
 
-    def _on_scene(self, item: Received) -> None:
+    def _on_frame(self, camera: str, item: Received) -> None:
         if self._taking.is_set():
-            self.handle_frame("scene", item)
-
-    def _on_wrist(self, item: Received) -> None:
-        if self._taking.is_set():
-            self.handle_frame("wrist", item)
+            self.handle_frame(camera, item)
 
     def handle_frame(self, camera: str, item: Received) -> None:
         """Decode, check and queue one received frame (in the bus's delivery thread)."""

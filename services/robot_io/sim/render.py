@@ -152,10 +152,8 @@ class RenderWorker:
         if self._thread is not None:
             self._queue.put(None)
             self._thread.join(timeout=10.0)
-        elif self._renderer is not None:
-            with _GL_LOCK:
-                self._renderer.close()
-            self._renderer = None
+        else:
+            self._free_renderer()
 
     # -- worker side
 
@@ -167,10 +165,7 @@ class RenderWorker:
                     return
                 self._run_one(*item)
         finally:
-            if self._renderer is not None:
-                with _GL_LOCK:
-                    self._renderer.close()
-                self._renderer = None
+            self._free_renderer()
 
     def _run_one(self, snapshot: RenderSnapshot, segmentation: bool, hidden_groups: tuple[int, ...],
                  fut: Future) -> None:
@@ -184,8 +179,15 @@ class RenderWorker:
 
     def _ensure_renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self._model, self.height, self.width)
+            with _GL_LOCK:
+                self._renderer = mujoco.Renderer(self._model, self.height, self.width)
         return self._renderer
+
+    def _free_renderer(self) -> None:
+        if self._renderer is not None:
+            with _GL_LOCK:
+                self._renderer.close()
+            self._renderer = None
 
     def _render(self, snap: RenderSnapshot, segmentation: bool, hidden_groups: tuple[int, ...] = ()) -> np.ndarray:
         if snap.visual.version != self._version:
@@ -203,19 +205,17 @@ class RenderWorker:
             option = mujoco.MjvOption()
             for g in hidden_groups:
                 option.geomgroup[g] = 0
-        with _GL_LOCK:
-            renderer = self._ensure_renderer()
+        renderer = self._ensure_renderer()
         renderer.update_scene(d, camera=self._cam_id, scene_option=option)  # CPU only: no GL call
-        if not segmentation:
-            with _GL_LOCK:
-                return renderer.render()
-        renderer.enable_segmentation_rendering()
+        if segmentation:
+            renderer.enable_segmentation_rendering()
         try:
             with _GL_LOCK:
                 pixels = renderer.render()
         finally:
-            renderer.disable_segmentation_rendering()
-        return pixels.astype(np.int32)
+            if segmentation:
+                renderer.disable_segmentation_rendering()
+        return pixels.astype(np.int32) if segmentation else pixels
 
 
 class SimCamera:
