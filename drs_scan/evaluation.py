@@ -8,7 +8,12 @@ GMM-LLS). Everything is scored with simulation truth (:mod:`drs_scan.trials`). T
 JSON of the issue (``samples.<sample>.{...}``) and Markdown tables with the seed's values beside.
 
 Each configuration (default, ablation, each estimator) runs on a freshly launched system
-(supervisord, services as processes); the spectra come from the bus during the campaign.
+(supervisord, services as processes); the spectra come from the bus during the campaign. A
+service that crashes mid-campaign is restarted by supervisord; the trial or hand-held pass it
+cut short is run again once every service is back (:meth:`System.recover`), and the JSON says
+so (``system_errors`` in the trial rows, ``incidents`` per sample). A campaign that cannot go on
+keeps what it measured: the sample cut short is written with its finished trials and
+``aborted``.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ from services.spectro.analysis import AnalysisError, compare
 
 from . import launch
 from .client import ClientError, SystemClient
-from .trials import SweepConfig, TrialConfig, TrialRecord, plan_sweeps, run_trials, summary
+from .trials import SweepConfig, TrialConfig, TrialRecord, TrialsAborted, plan_sweeps, run_trials, summary
 
 log = logging.getLogger(__name__)
 
@@ -114,9 +119,21 @@ class System:
         self.bus = ZenohBus(launch.client_bus_config(self.lcfg))
         self.client = SystemClient(self.bus, Keys())
         self.spectra: Inbox = self.bus.subscribe(Keys().spectrum, capacity=200_000)
+        self.pids = {s: self.sup.pid(s) or 0 for s in self.lcfg.services}
         self.client.spectro("calibrate", kind="dark")
         self.client.spectro("calibrate", kind="white")
         return self
+
+    def recover(self) -> str:
+        """Wait until every service runs again with its token on the bus (supervisord restarts a
+        crashed one); say which were restarted. A restarted spectro reloads its calibration from
+        disk; a restarted twin starts on its default sample (the caller selects it again)."""
+        pids = launch.wait_running(self.sup, self.bus, Keys(), self.lcfg.services, self.lcfg.ready_timeout_s)
+        restarted = [f"{s} restarted (pid {self.pids[s]} -> {pid})" for s, pid in pids.items() if pid != self.pids[s]]
+        self.pids = pids
+        found = "; ".join(restarted) or "every service still running"
+        log.warning("%s: %s", self.name, found)
+        return found
 
     def take_spectra(self) -> list[Spectrum]:
         """Every spectrum received since the last call."""
@@ -132,20 +149,44 @@ class System:
         self.sup.shutdown()
 
 
-def manual_passes(client: SystemClient, sample: str, cfg: EvalConfig) -> None:
+def manual_passes(sys_: System, sample: str, cfg: EvalConfig, incidents: list[str]) -> list[Spectrum]:
     """The hand-held baseline: ``manual_passes`` operator passes, each a sweep over the region of
-    the trials' lines (:func:`~drs_scan.trials.plan_sweeps`), following the surface."""
+    the trials' lines (:func:`~drs_scan.trials.plan_sweeps`), following the surface. Returns the
+    spectra taken on ``sample`` meanwhile. A pass the system stopped answering in is run again
+    (once per pass) after :meth:`System.recover`, its spectra dropped; what happened is appended
+    to ``incidents``."""
+    client = sys_.client
     centre = client.robot("sample", id=sample)["tip_pos_m"][:2]
+    spectra: list[Spectrum] = []
     for i, path in enumerate(plan_sweeps((centre[0], centre[1]), cfg.manual_passes, cfg.sweep)):
-        client.robot("place", x_m=path[0][0], y_m=path[0][1], height_mm=10.0)
-        run = client.robot("handheld", path=[list(q) for q in path], seed=cfg.seed + 1000 + i)
-        deadline = time.monotonic() + 60 + 20 * float(run["duration_s"]) / max(cfg.real_time_factor or 0.2, 0.05)
-        while client.robot("status")["handheld"].get("active"):
-            if time.monotonic() > deadline:
-                raise ClientError(f"hand-held pass on {sample} did not finish")
-            time.sleep(0.5)
-        log.info("manual pass %d on %s done (%.1f s of robot time, %.1f s scanning)", i, sample,
-                 run["duration_s"], run["scan_s"])
+        for attempt in range(1 + cfg.trial.system_retries):
+            try:
+                _hand_held_pass(client, sample, path, cfg.seed + 1000 + i, cfg.real_time_factor)
+                break
+            except ClientError as exc:
+                if attempt == cfg.trial.system_retries:
+                    raise
+                sys_.take_spectra()  # the cut-short pass's
+                found = sys_.recover()
+                client.robot("sample", id=sample)
+                incidents.append(f"manual pass {i}: {exc} (recovery: {found})")
+        spectra += [s for s in sys_.take_spectra() if s.sample_id == sample]
+        log.info("manual pass %d on %s done", i, sample)
+    return spectra
+
+
+def _hand_held_pass(client: SystemClient, sample: str, path: list[tuple[float, float]], seed: int,
+                    real_time_factor: float) -> None:
+    """One operator pass along ``path`` (world x, y in m) from 10 mm above its start; returns when
+    robot_io's hand-held model has finished it."""
+    client.robot("place", x_m=path[0][0], y_m=path[0][1], height_mm=10.0)
+    run = client.robot("handheld", path=[list(q) for q in path], seed=seed)
+    deadline = time.monotonic() + 60 + 20 * float(run["duration_s"]) / max(real_time_factor or 0.2, 0.05)
+    while client.robot("status")["handheld"].get("active"):
+        if time.monotonic() > deadline:
+            raise ClientError(f"hand-held pass on {sample} did not finish")
+        time.sleep(0.5)
+    log.info("hand-held pass on %s: %.1f s of robot time, %.1f s scanning", sample, run["duration_s"], run["scan_s"])
 
 
 def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, Any]:
@@ -160,10 +201,67 @@ def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, A
             "intensity_pct_manual": res.intensity_pct_manual, "intensity_pct_auto": res.intensity_pct_auto}
 
 
-def _sample_block(records: list[TrialRecord], spectra: dict[str, Any]) -> dict[str, Any]:
+def _sample_block(records: list[TrialRecord], spectra: dict[str, Any], incidents: list[str]) -> dict[str, Any]:
     block = summary(records)
     block["spectra"] = spectra
+    block["incidents"] = [e for r in records for e in r.system_errors] + incidents
     return block
+
+
+def _scan_spectra(spectra: list[Spectrum], records: list[TrialRecord]) -> list[Spectrum]:
+    """The spectra of the trials in ``records`` (not of attempts the system cut short)."""
+    lines = {r.plan.line_id for r in records}
+    return [s for s in spectra if s.line_id in lines]
+
+
+def _sample(sys_: System, sample: str, cfg: EvalConfig, servo: ServoConfig) -> dict[str, Any]:
+    """One sample of the main configuration: trials, then the hand-held passes, then Table II."""
+    tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": cfg.trials_for(sample), "seed": cfg.seed})
+    incidents: list[str] = []
+    try:
+        records = run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample), recover=sys_.recover)
+    except TrialsAborted as exc:
+        block = _sample_block(exc.records, {"error": "no manual passes: the trials were cut short"}, incidents)
+        block["aborted"] = str(exc)
+        raise CampaignAborted(str(exc), sample, block) from exc
+    auto = _scan_spectra([s for s in sys_.take_spectra() if s.sample_id == sample], records)
+    try:
+        manual = manual_passes(sys_, sample, cfg, incidents)
+    except ClientError as exc:
+        block = _sample_block(records, {"error": f"manual passes cut short: {exc}"}, incidents)
+        block["aborted"] = str(exc)
+        raise CampaignAborted(str(exc), sample, block) from exc
+    return _sample_block(records, spectra_figures(manual, auto), incidents)
+
+
+def _spread_trials(cfg: EvalConfig, servo: ServoConfig, name: str, servo_args: str,
+                   n_of: Callable[[int], int]) -> dict[str, Any]:
+    """A configuration of servo (ablation, an estimator) on a fresh system: ``n_of(i)`` trials on
+    the i-th sample, the first of that sample's plans (the same start poses as the main run).
+    The summary of the trials run; with ``aborted`` when the system could not be recovered."""
+    records: list[TrialRecord] = []
+    with System(cfg, name, servo_args) as sys_:
+        for i, sample in enumerate(cfg.samples):
+            tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n_of(i), "seed": cfg.seed})
+            try:
+                records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample),
+                                      recover=sys_.recover)
+            except TrialsAborted as exc:
+                block = summary(records + exc.records)
+                block["aborted"] = f"{sample}: {exc}"
+                return block
+    block = summary(records)
+    block["incidents"] = [e for r in records for e in r.system_errors]
+    return block
+
+
+class CampaignAborted(ClientError):
+    """The system stopped answering beyond recovery on ``sample``; ``block`` is what it measured."""
+
+    def __init__(self, message: str, sample: str, block: dict[str, Any]) -> None:
+        super().__init__(f"{sample}: {message}")
+        self.sample = sample
+        self.block = block
 
 
 def run_campaign(cfg: EvalConfig, progress: Callable[[dict[str, Any]], object] | None = None) -> dict[str, Any]:
@@ -179,34 +277,35 @@ def run_campaign(cfg: EvalConfig, progress: Callable[[dict[str, Any]], object] |
                                              "approach": SEED_APPROACH}}
     with System(cfg, "main") as sys_:
         for sample in cfg.samples:
-            tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": cfg.trials_for(sample), "seed": cfg.seed})
-            records = run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
-            auto = [s for s in sys_.take_spectra() if s.sample_id == sample]
-            manual_passes(sys_.client, sample, cfg)
-            manual = [s for s in sys_.take_spectra() if s.sample_id == sample]
-            result["samples"][sample] = _sample_block(records, spectra_figures(manual, auto))
+            try:
+                result["samples"][sample] = _sample(sys_, sample, cfg, servo)
+            except CampaignAborted as exc:
+                result["samples"][sample] = exc.block
+                result["aborted"] = str(exc)
+                report(result)
+                raise
             log.info("%s: success %.0f%%", sample, 100 * result["samples"][sample]["success_rate"])
             report(result)
+    configs: list[tuple[str, str, Callable[[int], int]]] = []
     if cfg.ablation_trials:
-        with System(cfg, "ablation", "--set mixer.height_compensation=false") as sys_:
-            records = []
-            for i, sample in enumerate(cfg.samples):
-                n = cfg.ablation_trials // len(cfg.samples) + (i < cfg.ablation_trials % len(cfg.samples))
-                tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n, "seed": cfg.seed})
-                records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
-            result["ablation"] = summary(records)
-            report(result)
+        def ablation_n(i: int) -> int:
+            return cfg.ablation_trials // len(cfg.samples) + (i < cfg.ablation_trials % len(cfg.samples))
+        configs.append(("ablation", "--set mixer.height_compensation=false", ablation_n))
     for method in cfg.jacobian_methods if cfg.jacobian_trials else []:
-        model = JACOBIAN_MODELS.get(method, "")
-        with System(cfg, f"jacobian-{method}",
-                    f"--set jacobian.method={method} --set jacobian.model_path={model}") as sys_:
-            records = []
-            for sample in cfg.samples:
-                n = max(1, cfg.jacobian_trials // len(cfg.samples))
-                tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n, "seed": cfg.seed})
-                records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample))
-            result["jacobian"][method] = summary(records)
+        configs.append((f"jacobian-{method}", f"--set jacobian.method={method} "
+                        f"--set jacobian.model_path={JACOBIAN_MODELS.get(method, '')}",
+                        lambda _i: max(1, cfg.jacobian_trials // len(cfg.samples))))
+    for name, servo_args, n_of in configs:
+        block = _spread_trials(cfg, servo, name, servo_args, n_of)
+        if name == "ablation":
+            result["ablation"] = block
+        else:
+            result["jacobian"][name.removeprefix("jacobian-")] = block
+        report(result)
+        if "aborted" in block:
+            result["aborted"] = f"{name}: {block['aborted']}"
             report(result)
+            raise CampaignAborted(block["aborted"], name, block)
     gmm_rows = [r for s in result["samples"].values() for r in s["rows"]]
     result["jacobian"]["gmm-lls"] = {"success_rate": float(np.mean([r["success"] for r in gmm_rows]))
                                      if gmm_rows else float("nan"), "trials": len(gmm_rows)}
@@ -258,7 +357,24 @@ def tables(result: dict[str, Any]) -> str:
         out += ["", "## Jacobian estimators (same start poses)", "", "| method | trials | success |", "|---|---|---|"]
         for method, b in result["jacobian"].items():
             out.append(f"| {method} | {b['trials']} | {_f(100 * b['success_rate'], 0)} % |")
-    return "\n".join(out) + "\n"
+    return "\n".join(out + _incidents(result)) + "\n"
+
+
+def _incidents(result: dict[str, Any]) -> list[str]:
+    """Markdown lines on what the system survived (trials and passes run again) and on where the
+    campaign stopped; none when nothing happened."""
+    blocks = [(f"{s}", b) for s, b in result["samples"].items()]
+    blocks += [("ablation", result["ablation"])] if result.get("ablation") else []
+    blocks += [(f"jacobian {m}", b) for m, b in result.get("jacobian", {}).items()]
+    items = [f"- {name}: {e}" for name, b in blocks for e in b.get("incidents", [])]
+    if not items and not result.get("aborted"):
+        return []
+    out = ["", "## System incidents", ""]
+    if items:
+        out += ["Run again after the system stopped answering (its services back under supervisord):", ""] + items
+    if result.get("aborted"):
+        out += ["", f"**The campaign stopped**: {result['aborted']}. The tables hold what it measured before."]
+    return out
 
 
 def write_outputs(result: dict[str, Any], json_path: str | None, report_dir: str | None) -> str:
@@ -281,4 +397,4 @@ def json_default(v: Any) -> Any:
     return str(v)
 
 
-__all__ = ["EvalConfig", "run_campaign", "tables", "write_outputs"]
+__all__ = ["CampaignAborted", "EvalConfig", "run_campaign", "tables", "write_outputs"]

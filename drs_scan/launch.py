@@ -234,6 +234,29 @@ def wait_alive(bus: ZenohBus, keys: Keys, services: list[str], timeout_s: float)
     raise LaunchError(f"services not alive after {timeout_s:.0f} s: {missing} (see logs in the run directory)")
 
 
+def wait_running(sup: Supervisor, bus: ZenohBus, keys: Keys, services: list[str], timeout_s: float) -> dict[str, int]:
+    """Wait until supervisord runs every service and each one's liveliness token is seen; a
+    program supervisord has given up on (FATAL) or that is stopped is started once. Returns each
+    service's pid. For a client that lost a service mid-run (a crash supervisord restarts) and
+    wants to go on once the system is whole again (wall time: this waits for processes)."""
+    deadline = time.monotonic() + timeout_s
+    started: set[str] = set()
+    while True:
+        states = {s: sup.status().get(s, "UNKNOWN").split()[0] for s in services}
+        for s, state in states.items():
+            if state in ("FATAL", "EXITED", "STOPPED") and s not in started:
+                log.warning("%s is %s: starting it", s, state)
+                sup.ctl("start", s)
+                started.add(s)
+        if all(state == "RUNNING" for state in states.values()):
+            break
+        if time.monotonic() > deadline:
+            raise LaunchError(f"services not running after {timeout_s:.0f} s: {states}")
+        time.sleep(0.2)
+    wait_alive(bus, keys, services, max(1.0, deadline - time.monotonic()))
+    return {s: sup.pid(s) or 0 for s in services}
+
+
 def up(cfg: LaunchConfig, services: list[str] | None = None, *, wait: bool = True) -> Supervisor:
     """Start supervisord and the given services; wait for their liveliness tokens."""
     chosen = services or cfg.services

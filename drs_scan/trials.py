@@ -16,6 +16,12 @@ It needs robot_io on the twin (``drs/sim/truth``), a perception (the real one or
 4. scores the trial with :func:`drs_scan.metrics.score_trial` (robot time from the target's
    acceptance by servo; truth pixels, positions and contact height).
 
+A trial the system stops answering in (a service crashed: its stream ends, a query times out)
+is run again, under a line id of its own (``<line_id>-retry<k>``), once the caller's ``recover``
+says the system is whole again, up to ``TrialConfig.system_retries`` times; the record keeps
+what went wrong before (``TrialRecord.system_errors``). A target servo rejects is not retried.
+When the retries run out, :class:`TrialsAborted` carries the trials already finished.
+
 The plans depend only on ``(seed, sample, index)``: every estimator or setting run with the same
 :class:`TrialConfig` sees the same lines and start poses. Measured values come from message
 stamps (robot clock); the wall-time timeouts only guard against a process that stopped.
@@ -27,7 +33,7 @@ import logging
 import time
 import zlib
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +41,9 @@ import numpy as np
 
 from common.bus import Inbox
 from common.clock import NS_PER_S
-from common.errors import ConfigError
+from common.errors import ConfigError, DrsError
 from common.schemas import RobotState, ServoStatus, SimTruth, Stage, Target
+from services.servo.controller import ROBOT_GONE
 
 from .client import ClientError, SystemClient
 from .metrics import TrialResult, TrialSeries, score_trial, summarise
@@ -44,6 +51,19 @@ from .metrics import TrialResult, TrialSeries, score_trial, summarise
 log = logging.getLogger(__name__)
 
 TERMINAL = (Stage.DONE, Stage.ABORTED)
+
+
+class TargetRejected(ClientError):
+    """servo rejected a trial's target (its reason in the message): the plan, not the system."""
+
+
+class TrialsAborted(ClientError):
+    """The system stopped answering and could not be recovered within the retries; ``records``
+    are the trials finished before."""
+
+    def __init__(self, message: str, records: list[TrialRecord]) -> None:
+        super().__init__(message)
+        self.records = records
 
 
 @dataclass
@@ -70,6 +90,9 @@ class TrialConfig:
     line_px: list[float] = field(default_factory=list)
     """A fixed line ``[u1, v1, u2, v2]`` (scene pixels) for every trial instead of the planned
     ones; the start poses are still drawn (around the planned line starts, on the sample)."""
+    system_retries: int = 1
+    """How many times a trial is run again after the system stopped answering in it (only with
+    a ``recover`` callback: :func:`run_trials`)."""
 
 
 @dataclass
@@ -147,6 +170,8 @@ class TrialRecord:
     """Contact force on the probe (truth) at each series sample."""
     status: StatusSeries
     robot: RobotSeries
+    system_errors: list[str] = field(default_factory=list)
+    """What stopped earlier attempts of this trial and what recovery found (empty: first run)."""
 
     def active_until_s(self) -> float:
         """End of approach + scan (the start of the retract), s from the acceptance."""
@@ -180,6 +205,7 @@ class TrialRecord:
             "max_force_n": f(float(np.max(self.force_n))) if self.force_n.size else None,
             "duration_s": f(float(self.series.t_s[-1])) if len(self.series.t_s) else None,
             "watchdog_s": round(self.robot.watchdog_s(self.active_until_s()), 3),
+            "system_errors": list(self.system_errors),
         }
 
 
@@ -355,6 +381,8 @@ class TrialRunner:
                         plan.line_id, plan.sample_id)
         c.bus.publish(c.keys.target, target)
         statuses, truth, states, final = self._follow(plan.line_id)
+        if final.stage == Stage.ABORTED and final.reason.startswith(ROBOT_GONE):
+            raise ClientError(f"servo aborted {plan.line_id}: {final.reason}")  # the robot went, not servo
         truth += self._truth_until(final.stamp_ns)
         states += self._decode_all(self.states, RobotState)
         mine = [s for s in statuses if s.line_id == plan.line_id]
@@ -383,7 +411,7 @@ class TrialRunner:
             for s in new_status:
                 statuses.append(s)
                 if f"target {line_id!r} rejected" in s.reason:
-                    raise ClientError(f"servo rejected {line_id}: {s.reason}")
+                    raise TargetRejected(f"servo rejected {line_id}: {s.reason}")
                 if s.line_id != line_id:
                     continue
                 started = started or s.stage in (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
@@ -400,6 +428,11 @@ class TrialRunner:
                 return out
         raise ClientError("simulation truth stopped arriving")
 
+    def drain(self) -> None:
+        """Drop every message waiting on this runner's subscriptions."""
+        for box in (self.truth, self.status, self.features, self.height, self.states):
+            box.drain()
+
     def close(self) -> None:
         """Close this runner's subscriptions."""
         for box in (self.status, self.features, self.height, self.states):
@@ -407,25 +440,58 @@ class TrialRunner:
 
 
 def run_trials(client: SystemClient, sample_id: str, cfg: TrialConfig, *, h_star_mm: float = 0.0,
-               progress: Callable[[TrialRecord], None] | None = None) -> list[TrialRecord]:
+               progress: Callable[[TrialRecord], None] | None = None,
+               recover: Callable[[], str] | None = None) -> list[TrialRecord]:
     """Run ``cfg.trials`` trials on ``sample_id`` of a launched twin system; one record per trial.
 
     The sample is chosen with robot_io's ``sample`` command (its reply gives the sample centre).
     ``h_star_mm`` is the settle height servo uses on this sample (for scoring). ``progress`` is
-    called after each trial. Raises :class:`ClientError` if the system stops answering.
+    called after each trial. ``recover`` waits until the system is whole again after it stopped
+    answering and says what it found (e.g. which service was restarted); with it a trial is run
+    again up to ``cfg.system_retries`` times (the module docstring). Raises
+    :class:`TargetRejected` when servo rejects a target, :class:`TrialsAborted` when the system
+    stops answering beyond that.
     """
     centre = client.robot("sample", id=sample_id)["tip_pos_m"][:2]
     runner = TrialRunner(client, cfg)
-    records = []
+    records: list[TrialRecord] = []
     try:
         for plan in plan_trials(sample_id, centre, cfg):
-            rec = runner.run_one(plan, h_star_mm)
+            rec = _run_with_retries(runner, plan, h_star_mm, records, recover)
             records.append(rec)
             if progress is not None:
                 progress(rec)
     finally:
         runner.close()
     return records
+
+
+def _run_with_retries(runner: TrialRunner, plan: TrialPlan, h_star_mm: float, done: list[TrialRecord],
+                      recover: Callable[[], str] | None) -> TrialRecord:
+    """One trial, run again under a new line id after each system error that ``recover`` mends."""
+    errors: list[str] = []
+    retries = runner.cfg.system_retries if recover is not None else 0
+    attempt = plan
+    while True:
+        try:
+            rec = runner.run_one(attempt, h_star_mm)
+        except TargetRejected:
+            raise
+        except ClientError as exc:
+            if len(errors) >= retries or recover is None:
+                raise TrialsAborted(f"trial {attempt.line_id}: {exc}", list(done)) from exc
+            log.warning("trial %s: %s; recovering the system to run it again", attempt.line_id, exc)
+            try:
+                found = recover()
+                runner.drain()  # what the lost processes sent last, on a robot clock that may have restarted
+                runner.client.robot("sample", id=plan.sample_id)  # a restarted twin starts on its default
+            except DrsError as rexc:
+                raise TrialsAborted(f"trial {attempt.line_id}: {exc}; recovery failed: {rexc}", list(done)) from rexc
+            errors.append(f"{attempt.line_id}: {exc} (recovery: {found})")
+            attempt = replace(plan, line_id=f"{plan.line_id}-retry{len(errors)}")
+            continue
+        rec.system_errors = errors
+        return rec
 
 
 def summary(records: list[TrialRecord]) -> dict[str, Any]:

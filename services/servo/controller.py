@@ -38,6 +38,15 @@ from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, 
 
 log = logging.getLogger(__name__)
 
+NO_ROBOT = "no robot state from robot_io"
+ROBOT_TOKEN_GONE = "robot_io liveliness token gone"
+ROBOT_LOST = "robot_io lost"
+ROBOT_CLOCK_RESTARTED = "robot clock restarted"
+ROBOT_GONE = (NO_ROBOT, ROBOT_TOKEN_GONE, ROBOT_LOST, ROBOT_CLOCK_RESTARTED)
+"""How the abort reasons begin when robot_io itself went away (crashed, restarted, its link lost):
+the line failed for want of a robot, not through anything servo did (``drs eval`` runs such a
+trial again once the system is whole)."""
+
 ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
 Z_HISTORY_LEN = 600  # robot states kept for carrying the height forward (3 s at 200 Hz)
 ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
@@ -136,7 +145,7 @@ class ServoController:
             self.clock.reset()
             self.features = self.height = self._height_measured = None
             self._z_history.clear()
-            self.abort("robot clock restarted (robot_io reset)", retract=False)
+            self.abort(f"{ROBOT_CLOCK_RESTARTED} (robot_io reset)", retract=False)
         gap = s_to_ns(self.cfg.safety.robot_lost_s)
         if self.robot is not None and self.stage in ACTIVE and rs.stamp_ns > self.robot.stamp_ns + gap:
             # servo did not watch the robot for that long (its own process stalled, or the link
@@ -256,15 +265,15 @@ class ServoController:
     def _robot_problem(self) -> str | None:
         s = self.cfg.safety
         if self.robot is None or self.robot_wall_s is None:
-            return "no robot state from robot_io"
+            return NO_ROBOT
         if not self.robot_alive:
-            return "robot_io liveliness token gone"
+            return ROBOT_TOKEN_GONE
         wall_age = self.wall_clock() - self.robot_wall_s
         if wall_age > s.robot_lost_wall_s:
-            return f"robot_io lost: no robot state for {wall_age:.2f} s (wall)"
+            return f"{ROBOT_LOST}: no robot state for {wall_age:.2f} s (wall)"
         robot_age = age_s(self.now_ns(), self.robot.stamp_ns)
         if robot_age > s.robot_lost_s:
-            return f"robot_io lost: no robot state for {robot_age:.2f} s (robot time)"
+            return f"{ROBOT_LOST}: no robot state for {robot_age:.2f} s (robot time)"
         return None
 
     def _robot_mode_problem(self) -> str | None:

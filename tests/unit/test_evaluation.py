@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import types
+
 import numpy as np
 import pytest
 
@@ -41,3 +44,25 @@ def test_table_ii_shows_ours_beside_the_seed_in_both_readings() -> None:
     assert f"{sp['rmse']:.3f} / {seed_rmse:.3f}" in row and f"{sp['angle']:.3f} / {seed_angle:.3f}" in row
     assert row.rstrip().endswith(f"| {sp['rmse_l2']:.2f} / {seed_rmse:.3f} |")
     assert "‖Δ‖₂ ×1e-3" in text
+
+
+def test_the_tables_say_what_the_system_survived_and_where_the_campaign_stopped() -> None:
+    sp = spectra_figures(_spectra(1, "manual", 0.0), _spectra(2, "scan", 0.05))
+    quiet = tables({"samples": {"liver_phantom": {**_block(sp), "incidents": []}}})
+    assert "System incidents" not in quiet
+    hit = {**_block(sp), "incidents": ["L-000: servo aborted L-000: robot_io liveliness token gone "
+                                       "(recovery: robot_io restarted (pid 1 -> 2))"]}
+    text = tables({"samples": {"liver_phantom": hit}, "ablation": {}, "jacobian": {},
+                   "aborted": "lamb_liver: trial L-007: simulation truth stopped arriving"})
+    section = text[text.index("## System incidents"):]
+    assert "- liver_phantom: L-000: servo aborted" in section and "robot_io restarted (pid 1 -> 2)" in section
+    assert "**The campaign stopped**: lamb_liver: trial L-007" in section
+
+
+def test_only_the_spectra_of_finished_trials_count_as_automatic() -> None:
+    from drs_scan.evaluation import _scan_spectra
+
+    kept = _spectra(1, "scan", 0.0)  # line "L"
+    cut = [dataclasses.replace(s, line_id="L0") for s in _spectra(2, "scan", 0.3)]  # an attempt cut short
+    rec = types.SimpleNamespace(plan=types.SimpleNamespace(line_id="L"))
+    assert _scan_spectra(kept + cut, [rec]) == kept  # type: ignore[list-item]

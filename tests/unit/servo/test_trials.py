@@ -16,11 +16,13 @@ from common.config import apply_overrides, from_dict
 from common.errors import ConfigError
 from common.keys import Keys
 from common.schemas import Features, Height, Reply, ServoStatus, SimTruth, Stage, Target
-from drs_scan.client import ClientError, SystemClient
+from drs_scan.client import SystemClient
 from drs_scan.evaluation import EvalConfig
 from drs_scan.trials import (
     SweepConfig,
+    TargetRejected,
     TrialConfig,
+    TrialsAborted,
     build_series,
     plan_sweeps,
     plan_trials,
@@ -28,6 +30,7 @@ from drs_scan.trials import (
     stage_at,
     summary,
 )
+from services.servo.controller import ROBOT_TOKEN_GONE
 
 KEYS = Keys()
 CENTRE = (0.555, 0.045)
@@ -117,6 +120,7 @@ class ScriptedSystem:
         self.script: list[tuple[int, str, np.ndarray]] = []  # (robot time, stage, tip position)
         self.line_id = ""
         self.stage = Stage.IDLE
+        self.reason = ""
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
 
@@ -128,19 +132,23 @@ class ScriptedSystem:
 
     def _loop(self) -> None:
         while not self.stop.is_set():
-            self.t_ns += 5 * MS
-            self._serve()
-            if self.t_ns % (10 * MS) == 0:
-                h = (self.pos[2] - 0.1) * 1000.0
-                self.bus.publish(KEYS.sim_truth, SimTruth(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
-                                                          list(self.pos), list(self.pos), h, 0.2, True, "s"))
-                self.bus.publish(KEYS.features, Features(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
-                                                         [0.0] * 4, [0.0] * 4, True, True))
-                self.bus.publish(KEYS.height, Height(self.t_ns, 0, h, 0.05, True))
-            changed = self._advance()
-            if changed or self.t_ns % (50 * MS) == 0:
-                self.bus.publish(KEYS.servo_status, ServoStatus(self.t_ns, 0, self.stage, self.line_id))
-            time.sleep(self.wall_step_s)
+            self._step()
+
+    def _step(self) -> None:
+        """One 5-ms step of the robot clock: queries, streams, the script."""
+        self.t_ns += 5 * MS
+        self._serve()
+        if self.t_ns % (10 * MS) == 0:
+            h = (self.pos[2] - 0.1) * 1000.0
+            self.bus.publish(KEYS.sim_truth, SimTruth(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
+                                                      list(self.pos), list(self.pos), h, 0.2, True, "s"))
+            self.bus.publish(KEYS.features, Features(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
+                                                     [0.0] * 4, [0.0] * 4, True, True))
+            self.bus.publish(KEYS.height, Height(self.t_ns, 0, h, 0.05, True))
+        changed = self._advance()
+        if changed or self.t_ns % (50 * MS) == 0:
+            self.bus.publish(KEYS.servo_status, ServoStatus(self.t_ns, 0, self.stage, self.line_id, self.reason))
+        time.sleep(self.wall_step_s)
 
     def _advance(self) -> bool:
         """Follow the script; True on a stage change."""
@@ -214,15 +222,107 @@ def test_a_full_trial_is_scored_with_the_values_of_the_script(system) -> None:
     assert s["rows"][0]["line_id"] == records[0].plan.line_id
 
 
-def test_a_rejected_target_raises_with_servo_reason() -> None:
+def test_a_rejected_target_raises_with_servo_reason_and_is_not_run_again() -> None:
     hub = FakeHub()
     sim = ScriptedSystem(hub)
     sim._plan = lambda t: sim.bus.publish(  # type: ignore[method-assign]
         KEYS.servo_status, ServoStatus(sim.t_ns, 0, Stage.IDLE, "", f"target {t.line_id!r} rejected: busy"))
+    recoveries: list[int] = []
     sim.thread.start()
     try:
-        with pytest.raises(ClientError, match="rejected: busy"):
-            run_trials(SystemClient(FakeBus(hub), KEYS), "liver_phantom", TrialConfig(trials=1))
+        with pytest.raises(TargetRejected, match="rejected: busy"):
+            run_trials(SystemClient(FakeBus(hub), KEYS), "liver_phantom", TrialConfig(trials=1),
+                       recover=lambda: str(recoveries.append(1)))
     finally:
         sim.stop.set()
         sim.thread.join(timeout=5)
+    assert recoveries == []  # the plan was refused, the system is fine: nothing to recover
+
+
+class CrashingSystem(ScriptedSystem):
+    """The scripted system whose robot_io "crashes" half-way through the approach of the
+    ``crash_on``-th target: servo aborts the line (as it does when robot_io's token goes), then
+    truth, perception and status fall silent until :meth:`restart`, which starts the robot clock
+    over from zero, as a restarted twin does."""
+
+    def __init__(self, hub: FakeHub, crash_on: int) -> None:
+        super().__init__(hub)
+        self.hub, self.crash_on, self.targets_seen, self.restarts = hub, crash_on, 0, 0
+        self.down = threading.Event()
+        self.crash_at_ns: int | None = None
+
+    def _plan(self, t: Target) -> None:
+        super()._plan(t)
+        self.targets_seen += 1
+        if self.targets_seen == self.crash_on:
+            at = self.t_ns + int(self.approach_s * 1e9 / 2)
+            self.script = [step for step in self.script if step[0] < at]
+            self.script.append((at, Stage.ABORTED, self.script[-1][2]))
+            self.crash_at_ns = at
+
+    def _loop(self) -> None:
+        while not self.stop.is_set():
+            if self.down.is_set():
+                time.sleep(0.001)
+                continue
+            if self.crash_at_ns is not None and self.t_ns > self.crash_at_ns + 20 * MS:
+                self.crash_at_ns = None
+                self.down.set()  # the abort is out; now the process is gone
+                continue
+            self._step()
+
+    def _advance(self) -> bool:
+        changed = super()._advance()
+        self.reason = ROBOT_TOKEN_GONE if self.stage == Stage.ABORTED else ""
+        return changed
+
+    def restart(self) -> str:
+        """The supervisor's restart, as the campaign's ``recover`` sees it: once the process is
+        gone (servo's abort came first), it runs again."""
+        assert self.down.wait(timeout=10.0), "recovery asked for while nothing crashed"
+        self.t_ns, self.stage, self.line_id, self.script = 0, Stage.IDLE, "", []
+        self.restarts += 1
+        self.down.clear()
+        return "robot_io restarted (pid 1 -> 2)"
+
+
+def _crashing(crash_on: int) -> CrashingSystem:
+    sim = CrashingSystem(FakeHub(), crash_on)
+    sim.thread.start()
+    return sim
+
+
+def test_a_trial_the_robot_crashed_in_is_run_again_after_recovery() -> None:
+    sim = _crashing(crash_on=1)
+    cfg = TrialConfig(trials=2, seed=1, ready_timeout_s=2.0)
+    try:
+        records = run_trials(SystemClient(FakeBus(sim.hub), KEYS), "liver_phantom", cfg, recover=sim.restart)
+    finally:
+        sim.stop.set()
+        sim.thread.join(timeout=5)
+    plans = plan_trials("liver_phantom", CENTRE, cfg)
+    assert sim.restarts == 1 and len(records) == 2
+    first, second = records
+    assert first.plan.line_id == f"{plans[0].line_id}-retry1" and first.plan.start_xy_m == plans[0].start_xy_m
+    assert first.result.success and first.final_stage == Stage.DONE  # the rerun, on the restarted clock
+    assert first.t0_ns < 2_000 * MS  # the clock started over from zero
+    (err,) = first.system_errors
+    assert err.startswith(f"{plans[0].line_id}: servo aborted") and ROBOT_TOKEN_GONE in err
+    assert err.endswith("(recovery: robot_io restarted (pid 1 -> 2))")
+    assert second.plan == plans[1] and second.system_errors == [] and second.result.success
+    assert [r["system_errors"] for r in summary(records)["rows"]] == [[err], []]
+
+
+def test_when_the_retries_run_out_the_finished_trials_come_with_the_error() -> None:
+    sim = _crashing(crash_on=2)
+    cfg = TrialConfig(trials=3, seed=1, ready_timeout_s=2.0, system_retries=0)
+    try:
+        with pytest.raises(TrialsAborted, match=f"{ROBOT_TOKEN_GONE}") as info:
+            run_trials(SystemClient(FakeBus(sim.hub), KEYS), "liver_phantom", cfg, recover=sim.restart)
+    finally:
+        sim.stop.set()
+        sim.thread.join(timeout=5)
+    assert sim.restarts == 0
+    (done,) = info.value.records
+    assert done.plan == plan_trials("liver_phantom", CENTRE, cfg)[0] and done.result.success
+
