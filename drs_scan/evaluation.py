@@ -171,7 +171,6 @@ def manual_passes(sys_: System, sample: str, cfg: EvalConfig, incidents: list[st
                 client.robot("sample", id=sample)
                 incidents.append(f"manual pass {i}: {exc} (recovery: {found})")
         spectra += [s for s in sys_.take_spectra() if s.sample_id == sample]
-        log.info("manual pass %d on %s done", i, sample)
     return spectra
 
 
@@ -186,7 +185,8 @@ def _hand_held_pass(client: SystemClient, sample: str, path: list[tuple[float, f
         if time.monotonic() > deadline:
             raise ClientError(f"hand-held pass on {sample} did not finish")
         time.sleep(0.5)
-    log.info("hand-held pass on %s: %.1f s of robot time, %.1f s scanning", sample, run["duration_s"], run["scan_s"])
+    log.info("hand-held pass (seed %d) on %s done: %.1f s of robot time, %.1f s scanning", seed, sample,
+             run["duration_s"], run["scan_s"])
 
 
 def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, Any]:
@@ -240,6 +240,7 @@ def _spread_trials(cfg: EvalConfig, servo: ServoConfig, name: str, servo_args: s
     the i-th sample, the first of that sample's plans (the same start poses as the main run).
     The summary of the trials run; with ``aborted`` when the system could not be recovered."""
     records: list[TrialRecord] = []
+    aborted = ""
     with System(cfg, name, servo_args) as sys_:
         for i, sample in enumerate(cfg.samples):
             tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n_of(i), "seed": cfg.seed})
@@ -247,11 +248,13 @@ def _spread_trials(cfg: EvalConfig, servo: ServoConfig, name: str, servo_args: s
                 records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample),
                                       recover=sys_.recover)
             except TrialsAborted as exc:
-                block = summary(records + exc.records)
-                block["aborted"] = f"{sample}: {exc}"
-                return block
+                records += exc.records
+                aborted = f"{sample}: {exc}"
+                break
     block = summary(records)
     block["incidents"] = [e for r in records for e in r.system_errors]
+    if aborted:
+        block["aborted"] = aborted
     return block
 
 
@@ -363,7 +366,7 @@ def tables(result: dict[str, Any]) -> str:
 def _incidents(result: dict[str, Any]) -> list[str]:
     """Markdown lines on what the system survived (trials and passes run again) and on where the
     campaign stopped; none when nothing happened."""
-    blocks = [(f"{s}", b) for s, b in result["samples"].items()]
+    blocks = list(result["samples"].items())
     blocks += [("ablation", result["ablation"])] if result.get("ablation") else []
     blocks += [(f"jacobian {m}", b) for m, b in result.get("jacobian", {}).items()]
     items = [f"- {name}: {e}" for name, b in blocks for e in b.get("incidents", [])]
