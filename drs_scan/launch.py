@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.bus import BusConfig, ZenohBus
+from common.bus import Bus, BusConfig, ZenohBus
 from common.config import load_config
 from common.errors import DrsError
 from common.keys import Keys
@@ -222,7 +222,7 @@ def client_bus_config(cfg: LaunchConfig, connect: list[str] | None = None) -> Bu
     return BusConfig(connect=connect or cfg.endpoints())
 
 
-def wait_alive(bus: ZenohBus, keys: Keys, services: list[str], timeout_s: float) -> None:
+def wait_alive(bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> None:
     """Wait until every service's liveliness token is seen (wall time: this is start-up)."""
     watches = {s: bus.watch_liveliness(keys.alive(s)) for s in services}
     deadline = time.monotonic() + timeout_s
@@ -234,7 +234,7 @@ def wait_alive(bus: ZenohBus, keys: Keys, services: list[str], timeout_s: float)
     raise LaunchError(f"services not alive after {timeout_s:.0f} s: {missing} (see logs in the run directory)")
 
 
-def wait_running(sup: Supervisor, bus: ZenohBus, keys: Keys, services: list[str], timeout_s: float) -> dict[str, int]:
+def wait_running(sup: Supervisor, bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> dict[str, int]:
     """Wait until supervisord runs every service and each one's liveliness token is seen; a
     program supervisord has given up on (FATAL) or that is stopped is started once. Returns each
     service's pid. For a client that lost a service mid-run (a crash supervisord restarts) and

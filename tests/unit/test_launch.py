@@ -7,14 +7,20 @@ import subprocess
 import threading
 import time
 
+import pytest
+
+from common.bus import FakeBus, FakeHub
+from common.keys import Keys
 from drs_scan.launch import (
     DEPLOY,
     SERVICES,
     LaunchConfig,
+    LaunchError,
     Supervisor,
     cpu_sets,
     load_launch_config,
     supervisor_env,
+    wait_running,
 )
 
 
@@ -87,3 +93,55 @@ def test_shutdown_waits_until_supervisord_has_exited_not_just_stopped_answering(
 
 def test_no_pidfile_means_no_daemon_pid(tmp_path) -> None:
     assert Supervisor(LaunchConfig(run_dir=str(tmp_path))).daemon_pid() is None
+
+
+class ScriptedSupervisor:
+    """supervisorctl's answers from a script: each program's states in turn (the last one
+    stays), and the pid it runs under once RUNNING; ``start`` is recorded."""
+
+    def __init__(self, states: dict[str, list[str]], pids: dict[str, int]) -> None:
+        self.states, self.pids, self.started = states, pids, []
+
+    def status(self) -> dict[str, str]:
+        now = {name: seq[0] for name, seq in self.states.items()}
+        for seq in self.states.values():
+            if len(seq) > 1:
+                seq.pop(0)
+        return {name: f"{state}   pid {self.pids[name]}, uptime 0:00:01" for name, state in now.items()}
+
+    def ctl(self, *args: str) -> None:
+        if args[0] == "start":
+            self.started.extend(args[1:])
+            for name in args[1:]:
+                self.states[name] = ["STARTING", "RUNNING"]
+
+    def pid(self, name: str) -> int:
+        return self.pids[name]
+
+
+def _alive_bus(services: list[str]) -> FakeBus:
+    hub = FakeHub()
+    for s in services:
+        FakeBus(hub).declare_token(Keys().alive(s))
+    return FakeBus(hub)
+
+
+def test_the_system_is_whole_again_once_every_program_runs_and_every_token_is_back() -> None:
+    sup = ScriptedSupervisor({"robot_io": ["BACKOFF", "STARTING", "RUNNING"], "servo": ["RUNNING"],
+                              "spectro": ["FATAL"]}, {"robot_io": 42, "servo": 7, "spectro": 9})
+    pids = wait_running(sup, _alive_bus(list(sup.states)), Keys(), list(sup.states), timeout_s=5.0)  # type: ignore[arg-type]
+    assert pids == {"robot_io": 42, "servo": 7, "spectro": 9}
+    assert sup.started == ["spectro"]  # supervisord had given up on it: started once, the others left to it
+
+
+def test_a_program_that_never_comes_back_is_named_in_the_error() -> None:
+    sup = ScriptedSupervisor({"robot_io": ["BACKOFF"], "servo": ["RUNNING"]}, {"robot_io": 0, "servo": 7})
+    with pytest.raises(LaunchError, match="not running after 0 s.*'robot_io': 'BACKOFF'"):
+        wait_running(sup, _alive_bus(["servo"]), Keys(), ["robot_io", "servo"], timeout_s=0.3)  # type: ignore[arg-type]
+    assert sup.started == []  # BACKOFF is supervisord's own retrying
+
+
+def test_a_running_program_without_its_token_is_not_whole() -> None:
+    sup = ScriptedSupervisor({"robot_io": ["RUNNING"]}, {"robot_io": 42})
+    with pytest.raises(LaunchError, match="not alive"):
+        wait_running(sup, _alive_bus([]), Keys(), ["robot_io"], timeout_s=0.3)  # type: ignore[arg-type]
