@@ -1,5 +1,7 @@
 """End to end: the campaign survives robot_io crashing mid-trial. The services run as processes
-under supervisord (the oracle as perception, the twin without cameras); robot_io is killed
+under supervisord (the oracle as perception and the twin without cameras, or the real perception
+service on the twin's rendered cameras: a restarted twin starts its robot clock over, which
+perception must notice); robot_io is killed
 (SIGKILL) as soon as servo scans the first trial's line. supervisord restarts it, the campaign
 waits for every service, selects the sample again, runs the trial again under a line id of its
 own, and goes on: both trials and the hand-held pass are scored, the incident is in the block,
@@ -41,9 +43,11 @@ def _kill_robot_io_at_first_scan(sys_: System, killed: threading.Event, stop: th
         status.close()
 
 
-def test_robot_io_killed_mid_trial_the_trial_is_run_again_and_the_campaign_goes_on(tmp_path) -> None:
+@pytest.mark.parametrize("perception", ["oracle", "real"])
+def test_robot_io_killed_mid_trial_the_trial_is_run_again_and_the_campaign_goes_on(tmp_path, perception) -> None:
     cfg = EvalConfig(samples=[SAMPLE], trials=2, manual_passes=1, ablation_trials=0, jacobian_trials=0,
-                     perception="oracle", real_time_factor=1.0, run_dir=str(tmp_path / "run"),
+                     perception=perception, real_time_factor=0.0 if perception == "real" else 1.0,
+                     run_dir=str(tmp_path / "run"),
                      ports=launch.free_ports(), sweep=SweepConfig(region_half_mm=8.0, rows=2))
     killed, stop = threading.Event(), threading.Event()
     with System(cfg, "main") as sys_:
