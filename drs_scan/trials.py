@@ -16,7 +16,8 @@ It needs robot_io on the twin (``drs/sim/truth``), a perception (the real one or
 4. scores the trial with :func:`drs_scan.metrics.score_trial` (robot time from the target's
    acceptance by servo; truth pixels, positions and contact height).
 
-A trial the system stops answering in (a service crashed: its stream ends, a query times out)
+A trial the system stops answering in (a service crashed: its stream ends, a query times out),
+or one servo aborted because robot_io went away (:data:`services.servo.controller.ROBOT_GONE`),
 is run again, under a line id of its own (``<line_id>-retry<k>``), once the caller's ``recover``
 says the system is whole again, up to ``TrialConfig.system_retries`` times; the record keeps
 what went wrong before (``TrialRecord.system_errors``). A target servo rejects is not retried.
