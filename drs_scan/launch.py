@@ -235,26 +235,30 @@ def wait_alive(bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> N
 
 
 def wait_running(sup: Supervisor, bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> dict[str, int]:
-    """Wait until supervisord runs every service and each one's liveliness token is seen; a
-    program supervisord has given up on (FATAL) or that is stopped is started once. Returns each
-    service's pid. For a client that lost a service mid-run (a crash supervisord restarts) and
-    wants to go on once the system is whole again (wall time: this waits for processes)."""
+    """Wait until the system is whole: supervisord runs every service (a program it has given up
+    on, FATAL, or that is stopped is started once) and each one's liveliness token is on the bus.
+    Returns each service's pid. For a client that lost a service mid-run (a crash supervisord
+    restarts) and goes on once every service is back (wall time: this waits for processes)."""
     deadline = time.monotonic() + timeout_s
+    watches = {s: bus.watch_liveliness(keys.alive(s)) for s in services}
     started: set[str] = set()
     while True:
-        states = {s: sup.status().get(s, "UNKNOWN").split()[0] for s in services}
+        rows = sup.status()
+        states = {s: (rows.get(s) or "UNKNOWN").split()[0] for s in services}
         for s, state in states.items():
             if state in ("FATAL", "EXITED", "STOPPED") and s not in started:
                 log.warning("%s is %s: starting it", s, state)
                 sup.ctl("start", s)
                 started.add(s)
-        if all(state == "RUNNING" for state in states.values()):
-            break
+        missing = [s for s, w in watches.items() if not w.alive()]
+        if not missing and all(state == "RUNNING" for state in states.values()):
+            pids = {s: sup.pid(s) or 0 for s in services}
+            if all(pids.values()):
+                return pids
         if time.monotonic() > deadline:
-            raise LaunchError(f"services not running after {timeout_s:.0f} s: {states}")
+            raise LaunchError(f"system not whole after {timeout_s:.0f} s: supervisor states {states}, "
+                              f"no liveliness token from {missing} (see the logs in the run directory)")
         time.sleep(0.2)
-    wait_alive(bus, keys, services, max(1.0, deadline - time.monotonic()))
-    return {s: sup.pid(s) or 0 for s in services}
 
 
 def up(cfg: LaunchConfig, services: list[str] | None = None, *, wait: bool = True) -> Supervisor:

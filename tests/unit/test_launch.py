@@ -136,12 +136,12 @@ def test_the_system_is_whole_again_once_every_program_runs_and_every_token_is_ba
 
 def test_a_program_that_never_comes_back_is_named_in_the_error() -> None:
     sup = ScriptedSupervisor({"robot_io": ["BACKOFF"], "servo": ["RUNNING"]}, {"robot_io": 0, "servo": 7})
-    with pytest.raises(LaunchError, match="not running after 0 s.*'robot_io': 'BACKOFF'"):
+    with pytest.raises(LaunchError, match="not whole after 0 s: supervisor states .*'robot_io': 'BACKOFF'"):
         wait_running(sup, _alive_bus(["servo"]), Keys(), ["robot_io", "servo"], timeout_s=0.3)  # type: ignore[arg-type]
     assert sup.started == []  # BACKOFF is supervisord's own retrying
 
 
 def test_a_running_program_without_its_token_is_not_whole() -> None:
     sup = ScriptedSupervisor({"robot_io": ["RUNNING"]}, {"robot_io": 42})
-    with pytest.raises(LaunchError, match="not alive"):
+    with pytest.raises(LaunchError, match=r"no liveliness token from \['robot_io'\]"):
         wait_running(sup, _alive_bus([]), Keys(), ["robot_io"], timeout_s=0.3)  # type: ignore[arg-type]
