@@ -119,7 +119,8 @@ class System:
         self.bus = ZenohBus(launch.client_bus_config(self.lcfg))
         self.client = SystemClient(self.bus, Keys())
         self.spectra: Inbox = self.bus.subscribe(Keys().spectrum, capacity=200_000)
-        self.pids = {s: self.sup.pid(s) or 0 for s in self.lcfg.services}
+        programs = launch.program_states(self.sup)
+        self.pids = {s: programs.get(s, ("", None))[1] or 0 for s in self.lcfg.services}
         self.client.spectro("calibrate", kind="dark")
         self.client.spectro("calibrate", kind="white")
         return self
@@ -201,10 +202,21 @@ def spectra_figures(manual: list[Spectrum], auto: list[Spectrum]) -> dict[str, A
             "intensity_pct_manual": res.intensity_pct_manual, "intensity_pct_auto": res.intensity_pct_auto}
 
 
-def _sample_block(records: list[TrialRecord], spectra: dict[str, Any], incidents: list[str]) -> dict[str, Any]:
+def _trial_config(cfg: EvalConfig, trials: int) -> TrialConfig:
+    """The campaign's trial settings with ``trials`` trials (plans drawn with the campaign's seed)."""
+    return TrialConfig(**{**cfg.trial.__dict__, "trials": trials, "seed": cfg.seed})
+
+
+def _block(records: list[TrialRecord], incidents: Sequence[str] = ()) -> dict[str, Any]:
+    """Summary of ``records`` with what the system survived on them (and ``incidents`` besides)."""
     block = summary(records)
+    block["incidents"] = [e for r in records for e in r.system_errors] + list(incidents)
+    return block
+
+
+def _sample_block(records: list[TrialRecord], spectra: dict[str, Any], incidents: list[str]) -> dict[str, Any]:
+    block = _block(records, incidents)
     block["spectra"] = spectra
-    block["incidents"] = [e for r in records for e in r.system_errors] + incidents
     return block
 
 
@@ -216,7 +228,7 @@ def _scan_spectra(spectra: list[Spectrum], records: list[TrialRecord]) -> list[S
 
 def _sample(sys_: System, sample: str, cfg: EvalConfig, servo: ServoConfig) -> dict[str, Any]:
     """One sample of the main configuration: trials, then the hand-held passes, then Table II."""
-    tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": cfg.trials_for(sample), "seed": cfg.seed})
+    tcfg = _trial_config(cfg, cfg.trials_for(sample))
     incidents: list[str] = []
     try:
         records = run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample), recover=sys_.recover)
@@ -243,16 +255,14 @@ def _spread_trials(cfg: EvalConfig, servo: ServoConfig, name: str, servo_args: s
     aborted = ""
     with System(cfg, name, servo_args) as sys_:
         for i, sample in enumerate(cfg.samples):
-            tcfg = TrialConfig(**{**cfg.trial.__dict__, "trials": n_of(i), "seed": cfg.seed})
             try:
-                records += run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample),
-                                      recover=sys_.recover)
+                records += run_trials(sys_.client, sample, _trial_config(cfg, n_of(i)),
+                                      h_star_mm=h_star_of(servo, sample), recover=sys_.recover)
             except TrialsAborted as exc:
                 records += exc.records
                 aborted = f"{sample}: {exc}"
                 break
-    block = summary(records)
-    block["incidents"] = [e for r in records for e in r.system_errors]
+    block = _block(records)
     if aborted:
         block["aborted"] = aborted
     return block
@@ -265,6 +275,23 @@ class CampaignAborted(ClientError):
         super().__init__(f"{sample}: {message}")
         self.sample = sample
         self.block = block
+        self.result: dict[str, Any] = {}
+        """The campaign's result up to here (set by :func:`run_campaign`)."""
+
+
+def _configurations(cfg: EvalConfig) -> list[tuple[str, str, Callable[[int], int]]]:
+    """The servo configurations after the main run: (name, servo arguments, trials on the i-th
+    sample) for the height-compensation-off ablation and each other Jacobian estimator."""
+    configs: list[tuple[str, str, Callable[[int], int]]] = []
+    n = len(cfg.samples)
+    if cfg.ablation_trials:
+        configs.append(("ablation", "--set mixer.height_compensation=false",
+                        lambda i: cfg.ablation_trials // n + (i < cfg.ablation_trials % n)))
+    for method in cfg.jacobian_methods if cfg.jacobian_trials else []:
+        configs.append((f"jacobian-{method}", f"--set jacobian.method={method} "
+                        f"--set jacobian.model_path={JACOBIAN_MODELS.get(method, '')}",
+                        lambda _i: max(1, cfg.jacobian_trials // n)))
+    return configs
 
 
 def run_campaign(cfg: EvalConfig, progress: Callable[[dict[str, Any]], object] | None = None) -> dict[str, Any]:
@@ -278,37 +305,30 @@ def run_campaign(cfg: EvalConfig, progress: Callable[[dict[str, Any]], object] |
                               "samples": {}, "ablation": {}, "jacobian": {},
                               "seed_paper": {"table_i": SEED_TABLE_I, "table_ii": SEED_TABLE_II,
                                              "approach": SEED_APPROACH}}
-    with System(cfg, "main") as sys_:
-        for sample in cfg.samples:
-            try:
-                result["samples"][sample] = _sample(sys_, sample, cfg, servo)
-            except CampaignAborted as exc:
-                result["samples"][sample] = exc.block
-                result["aborted"] = str(exc)
+    try:
+        with System(cfg, "main") as sys_:
+            for sample in cfg.samples:
+                try:
+                    result["samples"][sample] = _sample(sys_, sample, cfg, servo)
+                except CampaignAborted as exc:
+                    result["samples"][sample] = exc.block
+                    raise
+                log.info("%s: success %.0f%%", sample, 100 * result["samples"][sample]["success_rate"])
                 report(result)
-                raise
-            log.info("%s: success %.0f%%", sample, 100 * result["samples"][sample]["success_rate"])
+        for name, servo_args, n_of in _configurations(cfg):
+            block = _spread_trials(cfg, servo, name, servo_args, n_of)
+            if name == "ablation":
+                result["ablation"] = block
+            else:
+                result["jacobian"][name.removeprefix("jacobian-")] = block
+            if "aborted" in block:
+                raise CampaignAborted(block["aborted"], name, block)
             report(result)
-    configs: list[tuple[str, str, Callable[[int], int]]] = []
-    if cfg.ablation_trials:
-        def ablation_n(i: int) -> int:
-            return cfg.ablation_trials // len(cfg.samples) + (i < cfg.ablation_trials % len(cfg.samples))
-        configs.append(("ablation", "--set mixer.height_compensation=false", ablation_n))
-    for method in cfg.jacobian_methods if cfg.jacobian_trials else []:
-        configs.append((f"jacobian-{method}", f"--set jacobian.method={method} "
-                        f"--set jacobian.model_path={JACOBIAN_MODELS.get(method, '')}",
-                        lambda _i: max(1, cfg.jacobian_trials // len(cfg.samples))))
-    for name, servo_args, n_of in configs:
-        block = _spread_trials(cfg, servo, name, servo_args, n_of)
-        if name == "ablation":
-            result["ablation"] = block
-        else:
-            result["jacobian"][name.removeprefix("jacobian-")] = block
+    except CampaignAborted as exc:
+        result["aborted"] = str(exc)
+        exc.result = result
         report(result)
-        if "aborted" in block:
-            result["aborted"] = f"{name}: {block['aborted']}"
-            report(result)
-            raise CampaignAborted(block["aborted"], name, block)
+        raise
     gmm_rows = [r for s in result["samples"].values() for r in s["rows"]]
     result["jacobian"]["gmm-lls"] = {"success_rate": float(np.mean([r["success"] for r in gmm_rows]))
                                      if gmm_rows else float("nan"), "trials": len(gmm_rows)}

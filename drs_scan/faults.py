@@ -580,14 +580,9 @@ def signal_service(sup: Any, name: str, sig: int) -> int:
 
 def program_state(sup: Any, name: str) -> tuple[str, int | None]:
     """(supervisor state, pid or None) of one program, e.g. ('RUNNING', 1234)."""
-    line = sup.status().get(name, "")
-    parts = line.split()
-    state = parts[0] if parts else "UNKNOWN"
-    pid = None
-    if "pid" in parts:
-        raw = parts[parts.index("pid") + 1].rstrip(",")
-        pid = int(raw) if raw.isdigit() else None
-    return state, pid
+    from .launch import program_states
+
+    return program_states(sup).get(name, ("UNKNOWN", None))
 
 
 # ----------------------------------------------------------------------------- network

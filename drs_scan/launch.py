@@ -234,6 +234,20 @@ def wait_alive(bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> N
     raise LaunchError(f"services not alive after {timeout_s:.0f} s: {missing} (see logs in the run directory)")
 
 
+def program_states(sup: Supervisor) -> dict[str, tuple[str, int | None]]:
+    """Program name → (supervisor state, pid or None) from one ``supervisorctl status``, e.g.
+    ``{"robot_io": ("RUNNING", 1234), "servo": ("BACKOFF", None)}``."""
+    out = {}
+    for name, line in sup.status().items():
+        parts = line.split()
+        pid = None
+        if "pid" in parts[:-1]:
+            raw = parts[parts.index("pid") + 1].rstrip(",")
+            pid = int(raw) if raw.isdigit() else None
+        out[name] = (parts[0] if parts else "UNKNOWN", pid)
+    return out
+
+
 def wait_running(sup: Supervisor, bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> dict[str, int]:
     """Wait until the system is whole: supervisord runs every service (a program it has given up
     on, FATAL, or that is stopped is started once) and each one's liveliness token is on the bus.
@@ -243,18 +257,17 @@ def wait_running(sup: Supervisor, bus: Bus, keys: Keys, services: list[str], tim
     watches = {s: bus.watch_liveliness(keys.alive(s)) for s in services}
     started: set[str] = set()
     while True:
-        rows = sup.status()
-        states = {s: (rows.get(s) or "UNKNOWN").split()[0] for s in services}
+        programs = program_states(sup)
+        states = {s: programs.get(s, ("UNKNOWN", None))[0] for s in services}
         for s, state in states.items():
             if state in ("FATAL", "EXITED", "STOPPED") and s not in started:
                 log.warning("%s is %s: starting it", s, state)
                 sup.ctl("start", s)
                 started.add(s)
         missing = [s for s, w in watches.items() if not w.alive()]
-        if not missing and all(state == "RUNNING" for state in states.values()):
-            pids = {s: sup.pid(s) or 0 for s in services}
-            if all(pids.values()):
-                return pids
+        pids = {s: programs.get(s, ("UNKNOWN", None))[1] or 0 for s in services}
+        if not missing and all(state == "RUNNING" for state in states.values()) and all(pids.values()):
+            return pids
         if time.monotonic() > deadline:
             raise LaunchError(f"system not whole after {timeout_s:.0f} s: supervisor states {states}, "
                               f"no liveliness token from {missing} (see the logs in the run directory)")

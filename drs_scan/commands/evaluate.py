@@ -25,7 +25,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from ..evaluation import CampaignAborted, EvalConfig, run_campaign, write_outputs  # heavy: only when evaluating
+    from ..evaluation import (  # heavy: only when evaluating
+        CampaignAborted,
+        EvalConfig,
+        run_campaign,
+        tables,
+        write_outputs,
+    )
 
     data: dict = {}
     for name in ("samples", "trials", "seed", "manual_passes", "ablation_trials", "jacobian_trials", "perception"):
@@ -41,17 +47,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit(f"drs eval: --line wants U1,V1,U2,V2 (four numbers), got {args.line!r}")
         data["trial"] = {"line_px": line}
     cfg = from_dict(EvalConfig, apply_overrides(data, args.set))
-    partial: dict = {}
-
-    def keep(result: dict) -> None:
-        partial.update(result)
-        write_outputs(result, args.json, args.report)
-
     try:
-        result = run_campaign(cfg, progress=keep)
-    except CampaignAborted:
-        if partial:
-            print(write_outputs(partial, args.json, args.report))  # what it measured, then the error
+        result = run_campaign(cfg, progress=lambda partial: write_outputs(partial, args.json, args.report))
+    except CampaignAborted as exc:
+        print(tables(exc.result))  # what it measured (already written out), then the error
         raise
     print(write_outputs(result, args.json, args.report))
     return 0

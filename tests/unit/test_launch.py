@@ -97,7 +97,7 @@ def test_no_pidfile_means_no_daemon_pid(tmp_path) -> None:
 
 class ScriptedSupervisor:
     """supervisorctl's answers from a script: each program's states in turn (the last one
-    stays), and the pid it runs under once RUNNING; ``start`` is recorded."""
+    stays) with the pid it runs under; ``start`` is recorded."""
 
     def __init__(self, states: dict[str, list[str]], pids: dict[str, int]) -> None:
         self.states, self.pids, self.started = states, pids, []
@@ -114,9 +114,6 @@ class ScriptedSupervisor:
             self.started.extend(args[1:])
             for name in args[1:]:
                 self.states[name] = ["STARTING", "RUNNING"]
-
-    def pid(self, name: str) -> int:
-        return self.pids[name]
 
 
 def _alive_bus(services: list[str]) -> FakeBus:
