@@ -6,6 +6,7 @@
 # checkpoints in models_dir; see docs/perception.md.
 device: cpu                 # cpu or cuda (cuda:0, ...)
 num_threads: 1              # torch intra-op threads: 1 beats 2 on 2 shared cores (docs/index.md, e2e p99 50 -> 33 ms)
+num_interop_threads: 1      # torch inter-op threads: the height ensemble's members run in parallel on them
 models_dir: models/perception
 jit: true  # trace + freeze the networks with TorchScript at start-up (~40 % less CPU time)
 wrist_after_scene: true     # a wrist frame waits for its stamp's scene frame to be processed first (scene camera alive)

@@ -202,6 +202,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--threaded-s", type=float, default=5.0, help="seconds of the threaded 30 Hz run")
     b.add_argument("--no-jit", action="store_true", help="run the networks eagerly (no TorchScript tracing)")
     b.add_argument("--threads", type=int, default=2)
+    b.add_argument("--interop-threads", type=int, default=None,
+                   help="torch inter-op threads: the height ensemble's members run in parallel on them")
 
 
 # ---------------------------------------------------------------------------------- train / eval
@@ -346,6 +348,8 @@ def _bench_device(
     device: str, args: argparse.Namespace, scenes: list[np.ndarray], wrists: list[np.ndarray]
 ) -> dict[str, Any]:
     """Latency of the full per-frame work (decode, networks, filters, publish) on ``device``."""
+    import torch
+
     from common.bus import FakeBus, Received
     from common.codec import encode
     from common.keys import Keys
@@ -354,7 +358,8 @@ def _bench_device(
     from services.perception.pipeline import Pipeline
     from services.perception.service import bootstrap
 
-    cfg = PerceptionConfig(device=device, models_dir=args.models, num_threads=args.threads, jit=not args.no_jit)
+    cfg = PerceptionConfig(device=device, models_dir=args.models, num_threads=args.threads,
+                           num_interop_threads=torch.get_num_interop_threads(), jit=not args.no_jit)
     keys = Keys()
     pipe = Pipeline.from_config(cfg)
     svc = bootstrap(cfg, bus=FakeBus(), models=pipe)
@@ -371,8 +376,6 @@ def _bench_device(
         svc.handle_frame("wrist", Received(keys.camera_wrist, w_pay))
         svc.infer_once()
         if device.startswith("cuda"):
-            import torch
-
             torch.cuda.synchronize()
         if i >= 10:
             lat.append(time.perf_counter() - t0)
@@ -441,12 +444,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     from services.perception.pipeline import set_threads
 
-    set_threads(args.threads)
+    set_threads(args.threads, args.interop_threads)  # the inter-op pool is sized once, before any use
     scenes, wrists, source = _bench_frames(args.data, args.frames)
     result: dict[str, Any] = {
         "bench": "perception",
         "frames_from": source,
         "torch_threads": torch.get_num_threads(),
+        "torch_interop_threads": torch.get_num_interop_threads(),
         "command": _command_line(args, "bench", "perception"),
     }
     result.update({f"cpu_{k}": v for k, v in _bench_device("cpu", args, scenes, wrists).items()})

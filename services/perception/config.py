@@ -146,6 +146,9 @@ class PerceptionConfig:
     every op (the second core is busy), and one thread halved the loop's frame → twist latency
     (p99 50 → 33 ms, ``drs bench latency --perception-set num_threads=1``); alone on its cores,
     two are ~20 % faster (``drs bench perception --threads 2``)."""
+    num_interop_threads: int = 1
+    """torch inter-op threads: the members of the traced height ensemble run in parallel on
+    them (:class:`~.nets.MeanEnsemble`); 1 runs them one after the other."""
     models_dir: str = "models/perception"
     jit: bool = True
     wrist_after_scene: bool = True

@@ -27,6 +27,7 @@ from common.errors import ConfigError
 
 from . import checkpoint
 from .config import HeightSpec, LightSpec, PerceptionConfig, TipSpec
+from .nets import MeanEnsemble
 from .nets.tip import decode
 from .surface import SurfacePlane
 
@@ -138,9 +139,12 @@ class Networks:
 def fuse_for_inference(net: nn.Module) -> nn.Module:
     """The network with every batch norm folded into the convolution before it (torch.fx), for
     inference only: the same outputs to float rounding, ~15 % less CPU time for the slim nets
-    (fewer ops, less Python dispatch). A network fx cannot trace is returned unchanged."""
+    (fewer ops, less Python dispatch). An ensemble is fused member by member (fx does not trace
+    through its ``torch.jit.fork`` tasks). A network fx cannot trace is returned unchanged."""
     from torch.fx.experimental.optimization import fuse
 
+    if isinstance(net, MeanEnsemble):
+        return MeanEnsemble([fuse_for_inference(m) for m in net.members]).eval()
     try:
         return fuse(net.eval())
     except Exception as exc:  # fx tracing limits are not an error of the network: run it unfused
@@ -382,11 +386,13 @@ def wrist_input(grey: np.ndarray, spec: HeightSpec) -> np.ndarray:
     return grey
 
 
-def set_threads(num_threads: int) -> None:
-    """Size torch's CPU thread pools (intra-op and inter-op) to the cores the process owns."""
+def set_threads(num_threads: int, num_interop_threads: int | None = None) -> None:
+    """Size torch's CPU thread pools: ``num_threads`` intra-op threads (within one op) and
+    ``num_interop_threads`` inter-op threads (the traced height ensemble's members run in
+    parallel on these; default: as many as intra-op)."""
     torch.set_num_threads(max(1, num_threads))
     try:
-        torch.set_num_interop_threads(max(1, num_threads))
+        torch.set_num_interop_threads(max(1, num_threads if num_interop_threads is None else num_interop_threads))
     except RuntimeError as exc:  # only settable before the first parallel op
         log.debug("inter-op threads already fixed: %s", exc)
 

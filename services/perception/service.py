@@ -451,7 +451,7 @@ def bootstrap(
 ) -> PerceptionService:
     """Build the service on ``bus`` (not started). ``models`` defaults to the torch
     :class:`Pipeline` loaded from ``cfg.models_dir`` on ``cfg.device``."""
-    set_threads(cfg.num_threads)
+    set_threads(cfg.num_threads, cfg.num_interop_threads)
     estimator = models if models is not None else Pipeline.from_config(cfg)
     return PerceptionService(cfg, bus, estimator, keys or Keys())
 

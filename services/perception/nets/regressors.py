@@ -42,7 +42,12 @@ class ResNetRegressor(nn.Module):
 class MeanEnsemble(nn.Module):
     """Regressors of one architecture, trained apart, run on the same input: the mean of their
     (N,) outputs. Averaging members whose errors are not fully correlated lowers the error's
-    spread (a deep ensemble); each member keeps its own weights under ``members.<i>``."""
+    spread (a deep ensemble); each member keeps its own weights under ``members.<i>``.
+
+    Each member runs as its own ``torch.jit.fork`` task: eagerly (training, evaluation) the
+    tasks run one after the other, but traced with TorchScript they run in parallel on torch's
+    inter-op thread pool (``set_threads``), so with two pool threads a two-member ensemble
+    costs about one member's time when a second core is free."""
 
     def __init__(self, members: list[nn.Module]) -> None:
         super().__init__()
@@ -51,7 +56,8 @@ class MeanEnsemble(nn.Module):
         self.members = nn.ModuleList(members)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.stack([m(x) for m in self.members]).mean(0)
+        tasks = [torch.jit.fork(m, x) for m in self.members]
+        return torch.stack([torch.jit.wait(t) for t in tasks]).mean(0)
 
 
 def resnet50_height(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from services.perception import checkpoint
+from services.perception.nets import MeanEnsemble
 from services.perception.synthetic import write_synthetic
 from services.perception.training import (
     TrainConfig,
@@ -116,15 +117,21 @@ def test_metrics_helpers() -> None:
     assert m["mae_mm_near"] == pytest.approx(0.3) and m["mae_mm"] == pytest.approx((0.1 + 2 + 0.5) / 3)
 
 
-@pytest.mark.parametrize("kind", ["tip", "light", "height"])
+@pytest.mark.parametrize("kind", ["tip", "light", "height", "height_ensemble"])
 def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
+    import dataclasses
+
     import torch
 
     from services.perception.checkpoint import SPEC_TYPES, build
     from services.perception.pipeline import fuse_for_inference, trace_for_inference
 
     torch.manual_seed(0)
-    net = build(kind, SPEC_TYPES[kind]()).eval()
+    if kind == "height_ensemble":  # members fused one by one, run as parallel tasks once traced
+        kind, spec = "height", dataclasses.replace(SPEC_TYPES["height"](), members=2)
+        net = build(kind, spec).eval()
+    else:
+        net = build(kind, SPEC_TYPES[kind]()).eval()
     for m in net.modules():  # non-trivial batch-norm statistics, so the folding matters
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.5, 0.5)
@@ -135,6 +142,8 @@ def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
     traced = trace_for_inference(fused, shape)
     assert isinstance(traced, torch.jit.ScriptModule)
+    forks = str(traced.graph).count("prim::fork") + str(traced.inlined_graph).count("prim::fork")
+    assert (forks > 0) == (isinstance(net, MeanEnsemble)), "ensemble members run as forked tasks"
     with torch.inference_mode():
         outs = [net(x), fused(x), traced(x)]
     as_list = [o if isinstance(o, (tuple, list)) else [o] for o in outs]
