@@ -1,6 +1,8 @@
-"""The shipped height ensemble alone: one traced forward pass (fused, frozen, 1 intra-op thread,
-batch 1) with its members run one after the other (1 inter-op thread) and as parallel tasks
-(2 inter-op threads), and one member alone for scale.
+"""The shipped height ensemble alone, as the perception service loads it: one traced forward
+pass (fused, frozen, 1 intra-op thread, batch 1) with its members run one after the other (1
+inter-op thread) and as parallel tasks (2 inter-op threads); for scale one member alone, and
+the ensemble as forked tasks whatever the pool (``forked``: with one pool thread, the hand-over's
+cost).
 
 ``python benchmarks/height_ensemble.py [--rounds 3] [--iters 300] [--models models/perception]``
 prints JSON: per round and setting the median and p95 (ms, wall), and the medians over rounds.
@@ -28,13 +30,21 @@ def measure(models: str, iters: int, interop: int) -> dict[str, float]:
     import torch
 
     from services.perception import checkpoint
-    from services.perception.pipeline import fuse_for_inference, input_shape, set_threads, trace_for_inference
+    from services.perception.pipeline import (
+        fuse_for_inference,
+        input_shape,
+        load_networks,
+        set_threads,
+        trace_for_inference,
+    )
 
     set_threads(1, interop)
+    ensemble = load_networks(models).height  # as the service loads it (parallel members with interop > 1)
     net, spec, _ = checkpoint.load(checkpoint.path_for(models, "height"))
     shape = input_shape("height", spec)
-    ensemble = trace_for_inference(fuse_for_inference(net), shape)
     member = trace_for_inference(fuse_for_inference(copy.deepcopy(net.members[0])), shape)
+    net.parallel = True  # forked tasks whatever the pool: what they cost with one pool thread
+    forked = trace_for_inference(fuse_for_inference(net), shape)
     x = torch.rand(shape)
 
     def timed(f: torch.nn.Module) -> list[float]:
@@ -48,9 +58,10 @@ def measure(models: str, iters: int, interop: int) -> dict[str, float]:
                 out.append((time.perf_counter() - t0) * 1e3)
         return sorted(out)
 
-    ens, one = timed(ensemble), timed(member)
+    ens, one, fork = timed(ensemble), timed(member), timed(forked)
     return {"ensemble_ms_p50": statistics.median(ens), "ensemble_ms_p95": ens[int(0.95 * len(ens))],
-            "member_ms_p50": statistics.median(one), "members": len(net.members)}
+            "member_ms_p50": statistics.median(one), "forked_ms_p50": statistics.median(fork),
+            "members": len(net.members)}
 
 
 def main() -> int:
@@ -72,7 +83,7 @@ def main() -> int:
             row[f"interop_{interop}"] = json.loads(out)
         rounds.append(row)
     summary = {f"interop_{i}_{k}": statistics.median(r[f"interop_{i}"][k] for r in rounds)
-               for i in (1, 2) for k in ("ensemble_ms_p50", "member_ms_p50")}
+               for i in (1, 2) for k in ("ensemble_ms_p50", "member_ms_p50", "forked_ms_p50")}
     print(json.dumps({"bench": "height_ensemble", "command": " ".join(["python", *sys.argv]),
                       "rounds": rounds, "median": summary}, indent=2))
     return 0

@@ -144,7 +144,7 @@ def fuse_for_inference(net: nn.Module) -> nn.Module:
     from torch.fx.experimental.optimization import fuse
 
     if isinstance(net, MeanEnsemble):
-        return MeanEnsemble([fuse_for_inference(m) for m in net.members]).eval()
+        return MeanEnsemble([fuse_for_inference(m) for m in net.members], parallel=net.parallel).eval()
     try:
         return fuse(net.eval())
     except Exception as exc:  # fx tracing limits are not an error of the network: run it unfused
@@ -197,6 +197,8 @@ def load_networks(models_dir: str | Path, device: str = "cpu", *, fuse: bool = T
 
     def load(kind: str) -> tuple[nn.Module, Any]:
         net, spec, _ = checkpoint.load(checkpoint.path_for(models_dir, kind), device)
+        if isinstance(net, MeanEnsemble):  # members in parallel where the inter-op pool has room
+            net.parallel = torch.get_num_interop_threads() > 1
         if fuse:
             net = fuse_for_inference(net)
         if jit:

@@ -44,20 +44,25 @@ class MeanEnsemble(nn.Module):
     (N,) outputs. Averaging members whose errors are not fully correlated lowers the error's
     spread (a deep ensemble); each member keeps its own weights under ``members.<i>``.
 
-    Each member runs as its own ``torch.jit.fork`` task: eagerly (training, evaluation) the
-    tasks run one after the other, but traced with TorchScript they run in parallel on torch's
-    inter-op thread pool (``set_threads``), so with two pool threads a two-member ensemble
-    costs about one member's time when a second core is free."""
+    ``parallel``: each member runs as its own ``torch.jit.fork`` task. Eagerly (training,
+    evaluation) the tasks run one after the other; traced with TorchScript they run in parallel
+    on torch's inter-op thread pool, so with two pool threads a two-member ensemble costs about
+    one member's time when a second core is free. With one pool thread the hand-over only costs
+    (traced, 10-25 % slower than the plain loop, docs/perception.md), so it is off by default and
+    the pipeline turns it on when the pool has two or more threads (``load_networks``)."""
 
-    def __init__(self, members: list[nn.Module]) -> None:
+    def __init__(self, members: list[nn.Module], *, parallel: bool = False) -> None:
         super().__init__()
         if not members:
             raise ValueError("an ensemble needs at least one member")
         self.members = nn.ModuleList(members)
+        self.parallel = parallel
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        tasks = [torch.jit.fork(m, x) for m in self.members]
-        return torch.stack([torch.jit.wait(t) for t in tasks]).mean(0)
+        if self.parallel:
+            tasks = [torch.jit.fork(m, x) for m in self.members]
+            return torch.stack([torch.jit.wait(t) for t in tasks]).mean(0)
+        return torch.stack([m(x) for m in self.members]).mean(0)
 
 
 def resnet50_height(width_mult: float = 1.0, in_ch: int = 1) -> ResNetRegressor:

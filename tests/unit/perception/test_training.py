@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from services.perception import checkpoint
-from services.perception.nets import MeanEnsemble
 from services.perception.synthetic import write_synthetic
 from services.perception.training import (
     TrainConfig,
@@ -117,7 +116,7 @@ def test_metrics_helpers() -> None:
     assert m["mae_mm_near"] == pytest.approx(0.3) and m["mae_mm"] == pytest.approx((0.1 + 2 + 0.5) / 3)
 
 
-@pytest.mark.parametrize("kind", ["tip", "light", "height", "height_ensemble"])
+@pytest.mark.parametrize("kind", ["tip", "light", "height", "height_ensemble", "height_ensemble_parallel"])
 def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     import dataclasses
 
@@ -127,9 +126,11 @@ def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     from services.perception.pipeline import fuse_for_inference, trace_for_inference
 
     torch.manual_seed(0)
-    if kind == "height_ensemble":  # members fused one by one, run as parallel tasks once traced
+    parallel = kind.endswith("_parallel")
+    if kind.startswith("height_ensemble"):  # members fused one by one; parallel: as forked tasks
         kind, spec = "height", dataclasses.replace(SPEC_TYPES["height"](), members=2)
         net = build(kind, spec).eval()
+        net.parallel = parallel
     else:
         net = build(kind, SPEC_TYPES[kind]()).eval()
     for m in net.modules():  # non-trivial batch-norm statistics, so the folding matters
@@ -143,7 +144,7 @@ def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     traced = trace_for_inference(fused, shape)
     assert isinstance(traced, torch.jit.ScriptModule)
     forks = str(traced.graph).count("prim::fork") + str(traced.inlined_graph).count("prim::fork")
-    assert (forks > 0) == (isinstance(net, MeanEnsemble)), "ensemble members run as forked tasks"
+    assert (forks > 0) == parallel, "a parallel ensemble's members run as forked tasks, nothing else forks"
     with torch.inference_mode():
         outs = [net(x), fused(x), traced(x)]
     as_list = [o if isinstance(o, (tuple, list)) else [o] for o in outs]
