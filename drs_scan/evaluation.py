@@ -13,7 +13,9 @@ service that crashes mid-campaign is restarted by supervisord; the trial or hand
 cut short is run again once every service is back (:meth:`System.recover`), and the JSON says
 so (``system_errors`` in the trial rows, ``incidents`` per sample). A campaign that cannot go on
 keeps what it measured: the sample cut short is written with its finished trials and
-``aborted``.
+``aborted``. What the scoring lacks is counted too: ``missed_messages`` (key → messages
+published that never reached the campaign: truth, robot state and servo status during the
+trials, spectra during the whole sample) in each trial row, summed per sample and configuration.
 """
 
 from __future__ import annotations
@@ -136,6 +138,10 @@ class System:
         log.warning("%s: %s", self.name, found)
         return found
 
+    def spectra_missed(self) -> int:
+        """Spectra published so far that never reached the campaign (gaps in spectro's ``seq``)."""
+        return self.client.decoder.missed[Keys().spectrum]
+
     def take_spectra(self) -> list[Spectrum]:
         """Every spectrum received since the last call."""
         out = []
@@ -207,15 +213,24 @@ def _trial_config(cfg: EvalConfig, trials: int) -> TrialConfig:
     return TrialConfig(**{**cfg.trial.__dict__, "trials": trials, "seed": cfg.seed})
 
 
-def _block(records: list[TrialRecord], incidents: Sequence[str] = ()) -> dict[str, Any]:
-    """Summary of ``records`` with what the system survived on them (and ``incidents`` besides)."""
+def _block(records: list[TrialRecord], incidents: Sequence[str] = (), missed_spectra: int = 0) -> dict[str, Any]:
+    """Summary of ``records`` with what the system survived on them (and ``incidents`` besides)
+    and the messages that never reached the campaign (``missed_spectra``: on the spectrum key)."""
     block = summary(records)
     block["incidents"] = [e for r in records for e in r.system_errors] + list(incidents)
+    missed: dict[str, int] = {}
+    for r in records:
+        for key, n in r.missed_messages.items():
+            missed[key] = missed.get(key, 0) + n
+    if missed_spectra:
+        missed[Keys().spectrum] = missed_spectra
+    block["missed_messages"] = missed
     return block
 
 
-def _sample_block(records: list[TrialRecord], spectra: dict[str, Any], incidents: list[str]) -> dict[str, Any]:
-    block = _block(records, incidents)
+def _sample_block(records: list[TrialRecord], spectra: dict[str, Any], incidents: list[str],
+                  missed_spectra: int) -> dict[str, Any]:
+    block = _block(records, incidents, missed_spectra)
     block["spectra"] = spectra
     return block
 
@@ -230,20 +245,23 @@ def _sample(sys_: System, sample: str, cfg: EvalConfig, servo: ServoConfig) -> d
     """One sample of the main configuration: trials, then the hand-held passes, then Table II."""
     tcfg = _trial_config(cfg, cfg.trials_for(sample))
     incidents: list[str] = []
+    missed_before = sys_.spectra_missed()
     try:
         records = run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample), recover=sys_.recover)
     except TrialsAborted as exc:
-        block = _sample_block(exc.records, {"error": "no manual passes: the trials were cut short"}, incidents)
+        block = _sample_block(exc.records, {"error": "no manual passes: the trials were cut short"}, incidents,
+                              sys_.spectra_missed() - missed_before)
         block["aborted"] = str(exc)
         raise CampaignAborted(str(exc), sample, block) from exc
     auto = _scan_spectra([s for s in sys_.take_spectra() if s.sample_id == sample], records)
     try:
         manual = manual_passes(sys_, sample, cfg, incidents)
     except ClientError as exc:
-        block = _sample_block(records, {"error": f"manual passes cut short: {exc}"}, incidents)
+        block = _sample_block(records, {"error": f"manual passes cut short: {exc}"}, incidents,
+                              sys_.spectra_missed() - missed_before)
         block["aborted"] = str(exc)
         raise CampaignAborted(str(exc), sample, block) from exc
-    return _sample_block(records, spectra_figures(manual, auto), incidents)
+    return _sample_block(records, spectra_figures(manual, auto), incidents, sys_.spectra_missed() - missed_before)
 
 
 def _spread_trials(cfg: EvalConfig, servo: ServoConfig, name: str, servo_args: str,
@@ -384,17 +402,22 @@ def tables(result: dict[str, Any]) -> str:
 
 
 def _incidents(result: dict[str, Any]) -> list[str]:
-    """Markdown lines on what the system survived (trials and passes run again) and on where the
-    campaign stopped; none when nothing happened."""
+    """Markdown lines on what the system survived (trials and passes run again), on messages that
+    never reached the campaign and on where it stopped; none when nothing happened."""
     blocks = list(result["samples"].items())
     blocks += [("ablation", result["ablation"])] if result.get("ablation") else []
     blocks += [(f"jacobian {m}", b) for m, b in result.get("jacobian", {}).items()]
     items = [f"- {name}: {e}" for name, b in blocks for e in b.get("incidents", [])]
-    if not items and not result.get("aborted"):
+    lost = [f"- {name}: {n} on `{key}`" for name, b in blocks for key, n in sorted(b.get("missed_messages", {}).items())
+            if n]
+    if not items and not lost and not result.get("aborted"):
         return []
     out = ["", "## System incidents", ""]
     if items:
         out += ["Run again after the system stopped answering (its services back under supervisord):", ""] + items
+    if lost:
+        out += ([""] if items else []) + ["Published but never received by the campaign (the scores and Table II "
+                                          "lack them):", ""] + lost
     if result.get("aborted"):
         out += ["", f"**The campaign stopped**: {result['aborted']}. The tables hold what it measured before."]
     return out

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from common import codec
 from common.bus import Inbox
 from common.clock import NS_PER_S
 from common.errors import ConfigError, DrsError
@@ -173,6 +174,9 @@ class TrialRecord:
     robot: RobotSeries
     system_errors: list[str] = field(default_factory=list)
     """What stopped earlier attempts of this trial and what recovery found (empty: first run)."""
+    missed_messages: dict[str, int] = field(default_factory=dict)
+    """Key → truth, robot-state and servo-status messages published during the trial that never
+    reached the runner (gaps in their publishers' ``seq``): what the scored series lack."""
 
     def active_until_s(self) -> float:
         """End of approach + scan (the start of the retract), s from the acceptance."""
@@ -207,6 +211,7 @@ class TrialRecord:
             "duration_s": f(float(self.series.t_s[-1])) if len(self.series.t_s) else None,
             "watchdog_s": round(self.robot.watchdog_s(self.active_until_s()), 3),
             "system_errors": list(self.system_errors),
+            "missed_messages": dict(self.missed_messages),
         }
 
 
@@ -342,13 +347,16 @@ class TrialRunner:
         self.features = client.bus.subscribe(keys.features, capacity=64)
         self.height = client.bus.subscribe(keys.height, capacity=64)
         self.states = client.bus.subscribe(keys.robot_state, capacity=8192)
+        self.decoder = codec.DecodeCounter(log)
+        """Decodes what one trial records (a fresh one from the drains before each target on, so
+        its ``missed`` is what the trial's series lack, not what the runner dropped itself)."""
 
     def _decode_all(self, inbox: Inbox, cls: type, wait_s: float = 0.0) -> list[Any]:
         """Every message waiting in ``inbox`` (after waiting up to ``wait_s`` wall for the first)."""
         first = inbox.recv(timeout_s=wait_s) if wait_s > 0 else None
         out: list[Any] = []
         for item in ([first] if first is not None else []) + inbox.drain():
-            msg = self.client.decoder.decode(item.key, item.payload, cls)
+            msg = self.decoder.decode(item.key, item.payload, cls)
             if msg is not None:
                 out.append(msg)
         return out
@@ -378,6 +386,7 @@ class TrialRunner:
         self.truth.drain()
         self.status.drain()
         self.states.drain()
+        self.decoder = codec.DecodeCounter(log)
         target = Target([float(x) for x in start_px], [float(x) for x in end_px], self.cfg.speed_mm_s,
                         plan.line_id, plan.sample_id)
         c.bus.publish(c.keys.target, target)
@@ -392,7 +401,7 @@ class TrialRunner:
         robot = RobotSeries.from_states(states, t0)
         result = score_trial(series, start_px, end_px, h_star_mm, final_stage=final.stage)
         rec = TrialRecord(plan, start_px, end_px, h_star_mm, final.stage, final.reason, t0, result, series, force,
-                          status, robot)
+                          status, robot, missed_messages=dict(self.decoder.missed))
         log.info("trial %s: %s (%s) approach %.2f s", plan.line_id, "ok" if result.success else "FAILED",
                  result.reason or final.reason, result.approach_time_s)
         return rec

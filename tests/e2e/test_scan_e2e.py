@@ -27,6 +27,7 @@ def test_one_scan_per_sample_with_real_perception(tmp_path) -> None:
     done = 0
     for sample, block in saved["samples"].items():
         (row,) = block["rows"]
+        assert all(isinstance(n, int) and n > 0 for n in block["missed_messages"].values()), block["missed_messages"]
         assert row["final_stage"] in ("done", "aborted") and row["servo_reason"], row  # ended, with a reason
         if not row["success"]:
             continue  # the campaign's success rate is ~90 %, not 100 % (docs/evaluation.md)

@@ -59,6 +59,29 @@ def test_the_tables_say_what_the_system_survived_and_where_the_campaign_stopped(
     assert "**The campaign stopped**: lamb_liver: trial L-007" in section
 
 
+def test_the_tables_list_messages_the_campaign_never_received() -> None:
+    sp = spectra_figures(_spectra(1, "manual", 0.0), _spectra(2, "scan", 0.05))
+    quiet = tables({"samples": {"liver_phantom": {**_block(sp), "incidents": [], "missed_messages": {}}}})
+    assert "System incidents" not in quiet
+    lossy = {**_block(sp), "incidents": [], "missed_messages": {"drs/sim/truth": 2, "drs/spectro/spectrum": 1}}
+    section = tables({"samples": {"liver_phantom": lossy}})
+    section = section[section.index("## System incidents"):]
+    assert "Run again" not in section and "never received by the campaign" in section
+    assert "- liver_phantom: 2 on `drs/sim/truth`" in section
+    assert "- liver_phantom: 1 on `drs/spectro/spectrum`" in section
+
+
+def test_a_block_sums_the_trials_missed_messages_and_adds_the_spectra(monkeypatch) -> None:
+    import drs_scan.evaluation as ev
+
+    monkeypatch.setattr(ev, "summary", lambda records: {"trials": len(records)})  # the figures are not the point
+    rows = [types.SimpleNamespace(missed_messages=m, system_errors=[]) for m in
+            ({"drs/sim/truth": 2}, {}, {"drs/sim/truth": 1, "drs/robot/state": 4})]
+    b = ev._block(rows, missed_spectra=5)  # type: ignore[arg-type]
+    assert b["missed_messages"] == {"drs/sim/truth": 3, "drs/robot/state": 4, "drs/spectro/spectrum": 5}
+    assert b["trials"] == 3 and b["incidents"] == []
+
+
 def test_only_the_spectra_of_finished_trials_count_as_automatic() -> None:
     from drs_scan.evaluation import _scan_spectra
 

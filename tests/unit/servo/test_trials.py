@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -123,6 +124,10 @@ class ScriptedSystem:
         self.reason = ""
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._loop, daemon=True)
+        self.truth_seq = 0
+        self.placements = 0
+        self.lose_truth: Callable[[int, str], bool] = lambda _t_ns, _stage: False
+        """(robot time, stage) → this truth message is lost on its way (its ``seq`` is used up)."""
 
     def px(self, pos: np.ndarray) -> list[float]:
         return [320.0 + 2000.0 * (pos[0] - CENTRE[0]), 240.0 + 2000.0 * (pos[1] - CENTRE[1])]
@@ -140,8 +145,11 @@ class ScriptedSystem:
         self._serve()
         if self.t_ns % (10 * MS) == 0:
             h = (self.pos[2] - 0.1) * 1000.0
-            self.bus.publish(KEYS.sim_truth, SimTruth(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
-                                                      list(self.pos), list(self.pos), h, 0.2, True, "s"))
+            if not self.lose_truth(self.t_ns, self.stage):
+                self.bus.publish(KEYS.sim_truth, SimTruth(self.t_ns, self.truth_seq, self.px(self.pos),
+                                                          self.px(self.pos), list(self.pos), list(self.pos), h, 0.2,
+                                                          True, "s"))
+            self.truth_seq += 1
             self.bus.publish(KEYS.features, Features(self.t_ns, 0, self.px(self.pos), self.px(self.pos),
                                                      [0.0] * 4, [0.0] * 4, True, True))
             self.bus.publish(KEYS.height, Height(self.t_ns, 0, h, 0.05, True))
@@ -165,6 +173,7 @@ class ScriptedSystem:
         for q in self.queries["place"].drain():
             a = q.request().args
             self.pos = np.array([a["x_m"], a["y_m"], 0.1 + a["height_mm"] / 1000.0])
+            self.placements += 1
             q.reply(Reply(True, data={"time_ns": self.t_ns}))
         for item in self.targets.drain():
             self._plan(codec.decode_text_or_msgpack(item.payload, Target))
@@ -220,6 +229,34 @@ def test_a_full_trial_is_scored_with_the_values_of_the_script(system) -> None:
     s = summary(records)
     assert s["trials"] == 2 and s["success_rate"] == 1.0 and len(s["rows"]) == 2
     assert s["rows"][0]["line_id"] == records[0].plan.line_id
+
+
+def test_messages_lost_during_a_trial_are_counted_and_those_before_it_are_not(system) -> None:
+    sim, client = system
+    lost_in_scan: dict[str, int] = {}
+    lost_before: list[int] = []
+
+    def lose(t_ns: int, stage: str) -> bool:
+        """Every other truth message before the runner placed the tip for the first time (what
+        waits in its inbox then is dropped before the target), and the first three of each
+        line's scan."""
+        if sim.placements == 0 and t_ns % (20 * MS) == 0:
+            lost_before.append(t_ns)
+            return True
+        if stage == Stage.SCAN and lost_in_scan.get(sim.line_id, 0) < 3:
+            lost_in_scan[sim.line_id] = lost_in_scan.get(sim.line_id, 0) + 1
+            return True
+        return False
+
+    sim.lose_truth = lose
+    deadline = time.monotonic() + 10.0
+    while len(lost_before) < 3 and time.monotonic() < deadline:  # some lost before anything runs
+        time.sleep(0.001)
+    assert len(lost_before) >= 3
+    records = run_trials(client, "liver_phantom", TrialConfig(trials=2, seed=1, speed_mm_s=5.0))
+    assert all(r.result.success for r in records)
+    assert [r.missed_messages for r in records] == [{KEYS.sim_truth: 3}] * 2
+    assert [row["missed_messages"] for row in summary(records)["rows"]] == [{KEYS.sim_truth: 3}] * 2
 
 
 def test_a_rejected_target_raises_with_servo_reason_and_is_not_run_again() -> None:
