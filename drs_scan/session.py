@@ -56,18 +56,21 @@ def load_session(path: str | Path, keys: Keys | None = None) -> Session:
     return s
 
 
-def epoch_start_log_ns(session: Session, keys: Keys, before_log_ns: int) -> int:
-    """Log time of the robot clock's last restart (a twin reset: a RobotState stamped before its
-    predecessor) before ``before_log_ns``; 0 if none. Stamps of different epochs overlap, so a
-    line's messages are taken from its own epoch only."""
-    start, prev = 0, None
-    for rs in session.topic(keys.robot_state):
-        if rs[LOG_NS] > before_log_ns:
+def of_epoch(messages: list[dict[str, Any]], before_log_ns: int) -> list[dict[str, Any]]:
+    """The messages of one key (one publisher's stream, in the order recorded) from the robot
+    clock's last restart before ``before_log_ns`` (log time) on: a twin reset shows in the stream
+    itself as a message stamped before its predecessor. Stamps of different epochs overlap, so a
+    line's messages are taken from its own epoch only. Each key's own stream says where its
+    epoch starts: the recorder takes each key in its own delivery thread, so the old clock's
+    last messages on one key can be recorded after the new clock's first on another (a demo's
+    report once scored a truth sample of the old clock as the scan's start)."""
+    start = 0
+    for i in range(1, len(messages)):
+        if messages[i].get(LOG_NS, 0) > before_log_ns:
             break
-        if prev is not None and rs["stamp_ns"] < prev:
-            start = rs[LOG_NS]
-        prev = rs["stamp_ns"]
-    return start
+        if messages[i]["stamp_ns"] < messages[i - 1]["stamp_ns"]:
+            start = i
+    return messages[start:]
 
 
 def decode_jpeg_rgb(data: bytes) -> np.ndarray:
@@ -114,13 +117,9 @@ def lines_of(session: Session, keys: Keys | None = None) -> list[LineRecord]:
         stages = [st["stage"] for st in sts]
         t0, t1 = t_status[0], t_status[-1]
         tgt = targets.get(line_id, {})
-        since = epoch_start_log_ns(session, keys, sts[0].get(LOG_NS, 0))
-
-        def of_epoch(key: str, since: int = since) -> list[dict[str, Any]]:
-            return [m for m in session.topic(key) if m.get(LOG_NS, 0) >= since]
-
-        truth = _truth_series(of_epoch(keys.sim_truth), t0, t1, t_status, stages)
-        feats = [f for f in of_epoch(keys.features) if t0 <= f["stamp_ns"] / 1e9 <= t1]
+        first_log_ns = sts[0].get(LOG_NS, 0)
+        truth = _truth_series(of_epoch(session.topic(keys.sim_truth), first_log_ns), t0, t1, t_status, stages)
+        feats = [f for f in of_epoch(session.topic(keys.features), first_log_ns) if t0 <= f["stamp_ns"] / 1e9 <= t1]
         spectra = [sp for sp in session.topic(keys.spectrum) if sp.get("line_id") == line_id]
         out.append(LineRecord(
             line_id=line_id,

@@ -14,16 +14,20 @@ from drs_scan.recorder import COMPRESSED_IMAGE_SCHEMA, compressed_image_json
 from drs_scan.report import write_report
 
 
-def _record(path, earlier_epoch: bool = False, recorder_meta: dict[str, str] | None = None) -> None:
+def _record(path, earlier_epoch: bool = False, recorder_meta: dict[str, str] | None = None,
+            late_stale: bool = False) -> None:
     """A session: scene frame, target, 10 s of truth/status/features/spectra. With
-    ``earlier_epoch``, first 12 s of a robot clock that was then reset (twin reset): junk truth,
-    features and robot states with stamps that overlap the line's."""
+    ``earlier_epoch``, first 12 s (8 s) of a robot clock that was then reset (twin reset): junk truth,
+    features and robot states with stamps that overlap the line's. With ``late_stale`` too, the
+    old clock's last truth and features reach the recorder just after the new clock's first
+    robot state (each key has its own delivery thread, so their order across keys is not kept)."""
     k = Keys()
     start, end = np.array([200.0, 240.0]), np.array([400.0, 240.0])
     with McapLog(path) as rec:
         log0 = 0
+        n_old = 79 if late_stale else 120  # the old clock's last stamp inside the line's span, or after it
         if earlier_epoch:
-            for i in range(120):
+            for i in range(n_old):
                 t_ns = int(i * 1e8)
                 rec.write_message(k.robot_state, RobotState(t_ns, i, [0.0] * 7, [0.0] * 7, [0.0, 0.0, 0.3],
                                                             [0, 1, 0, 0], [0.0] * 3, [0.0] * 3, "servo"), log_time_ns=i)
@@ -34,6 +38,13 @@ def _record(path, earlier_epoch: bool = False, recorder_meta: dict[str, str] | N
             log0 = 1000
             rec.write_message(k.robot_state, RobotState(0, 0, [0.0] * 7, [0.0] * 7, [0.5, 0.0, 0.12],
                                                         [0, 1, 0, 0], [0.0] * 3, [0.0] * 3, "servo"), log_time_ns=log0)
+            if late_stale:
+                t_ns = int(n_old * 1e8)
+                rec.write_message(k.sim_truth, SimTruth(t_ns, n_old, [10.0, 10.0], [600.0, 20.0], [0.0, 0.0, 0.3],
+                                                        [0.0, 0.0, 0.0], 90.0, 0.0, False, ""), log_time_ns=log0)
+                rec.write_message(k.features, Features(t_ns, n_old, [10.0, 10.0], [600.0, 20.0], [1, 0, 0, 1],
+                                                       [1, 0, 0, 1], True, True), log_time_ns=log0)
+                log0 += 1
         img = Image.from_array(np.full((480, 640, 3), 90, np.uint8), stamp_ns=1, seq=0, camera="scene")
         rec.write(k.camera_scene, "foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA,
                   compressed_image_json(img, 80), log_time_ns=log0 + 1)
@@ -60,9 +71,10 @@ def _record(path, earlier_epoch: bool = False, recorder_meta: dict[str, str] | N
             rec.add_metadata("recorder", recorder_meta)
 
 
-@pytest.mark.parametrize("earlier_epoch", [False, True], ids=["one-epoch", "after-a-twin-reset"])
-def test_report_from_recording(tmp_path, earlier_epoch: bool) -> None:
-    _record(tmp_path / "s.mcap", earlier_epoch)
+@pytest.mark.parametrize(("earlier_epoch", "late_stale"), [(False, False), (True, False), (True, True)],
+                         ids=["one-epoch", "after-a-twin-reset", "old-clock-messages-recorded-after-the-reset"])
+def test_report_from_recording(tmp_path, earlier_epoch: bool, late_stale: bool) -> None:
+    _record(tmp_path / "s.mcap", earlier_epoch, late_stale=late_stale)
     path = write_report(tmp_path / "s.mcap", tmp_path / "report", {"lamb_liver": 0.0})
     text = path.read_text()
     assert "Line `L1` on `lamb_liver`" in text and "in-contact success | yes" in text
