@@ -6,8 +6,8 @@ Rules from DESIGN.md section 9, built in here so services cannot get them wrong:
   thread, the oldest dropped when full, never blocks); one pump thread per key moves them on to
   a bounded ring (:class:`Inbox`, latest wins); decoding and replies happen in the service's
   own threads;
-- images are published express with congestion DROP; twist commands and e-stop with
-  REAL_TIME priority and congestion BLOCK (:class:`QoS`);
+- images are published express with congestion DROP at DATA_LOW priority (below everything
+  else); twist commands and e-stop with REAL_TIME priority and congestion BLOCK (:class:`QoS`);
 - sessions are context managers and close cleanly on SIGINT/SIGTERM.
 """
 
@@ -37,7 +37,7 @@ PUMP_JOIN_S = 5.0
 
 class QoS(enum.Enum):
     """Publication classes: DATA (reliable, default priority), IMAGE (express, drop when
-    congested), CONTROL (real-time priority, block rather than drop)."""
+    congested, DATA_LOW priority), CONTROL (real-time priority, block rather than drop)."""
 
     DATA = "data"
     IMAGE = "image"
@@ -284,7 +284,10 @@ class ZenohBus:
             pub = self._publishers.get((key, qos))
             if pub is None:
                 if qos is QoS.IMAGE:
-                    opts = dict(express=True, congestion_control=z.CongestionControl.DROP)
+                    # below DATA: a link backed up with frames drops frames, not the state and
+                    # truth queued behind them (docs/faults.md, finding 8)
+                    opts = dict(express=True, congestion_control=z.CongestionControl.DROP,
+                                priority=z.Priority.DATA_LOW)
                 elif qos is QoS.CONTROL:
                     opts = dict(
                         priority=z.Priority.REAL_TIME,

@@ -48,6 +48,19 @@ def test_pub_sub_query_liveliness(zenoh_pair) -> None:
     wait_for(lambda: not watch.alive(), 10, what="token gone")
 
 
+def test_each_publication_class_has_its_priority_and_congestion_control(zenoh_pair) -> None:
+    import zenoh
+
+    a, _, _ = zenoh_pair
+    image = a._publisher("drs/camera/scene", QoS.IMAGE)
+    data = a._publisher("drs/robot/state", QoS.DATA)
+    control = a._publisher("drs/robot/cmd/twist", QoS.CONTROL)
+    # frames queue below everything else on a link: when it backs up, frames are dropped first
+    assert image.priority == zenoh.Priority.DATA_LOW and image.congestion_control == zenoh.CongestionControl.DROP
+    assert data.priority == zenoh.Priority.DATA
+    assert control.priority == zenoh.Priority.REAL_TIME and control.congestion_control == zenoh.CongestionControl.BLOCK
+
+
 def test_a_handler_subscription_runs_in_the_keys_pump_thread(zenoh_pair) -> None:
     """With a handler, each sample is handed on in the bus's pump thread for that key (no
     inbox queue in between), in order, and a handler that raises loses only its own sample."""
