@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -218,20 +219,8 @@ def _block(records: list[TrialRecord], incidents: Sequence[str] = (), missed_spe
     and the messages that never reached the campaign (``missed_spectra``: on the spectrum key)."""
     block = summary(records)
     block["incidents"] = [e for r in records for e in r.system_errors] + list(incidents)
-    missed: dict[str, int] = {}
-    for r in records:
-        for key, n in r.missed_messages.items():
-            missed[key] = missed.get(key, 0) + n
-    if missed_spectra:
-        missed[Keys().spectrum] = missed_spectra
-    block["missed_messages"] = missed
-    return block
-
-
-def _sample_block(records: list[TrialRecord], spectra: dict[str, Any], incidents: list[str],
-                  missed_spectra: int) -> dict[str, Any]:
-    block = _block(records, incidents, missed_spectra)
-    block["spectra"] = spectra
+    missed = sum((Counter(r.missed_messages) for r in records), Counter({Keys().spectrum: missed_spectra}))
+    block["missed_messages"] = {key: n for key, n in missed.items() if n}
     return block
 
 
@@ -246,22 +235,23 @@ def _sample(sys_: System, sample: str, cfg: EvalConfig, servo: ServoConfig) -> d
     tcfg = _trial_config(cfg, cfg.trials_for(sample))
     incidents: list[str] = []
     missed_before = sys_.spectra_missed()
+
+    def block(records: list[TrialRecord], spectra: dict[str, Any]) -> dict[str, Any]:
+        return {**_block(records, incidents, sys_.spectra_missed() - missed_before), "spectra": spectra}
+
+    def aborted(records: list[TrialRecord], exc: Exception, what: str) -> CampaignAborted:
+        return CampaignAborted(str(exc), sample, {**block(records, {"error": what}), "aborted": str(exc)})
+
     try:
         records = run_trials(sys_.client, sample, tcfg, h_star_mm=h_star_of(servo, sample), recover=sys_.recover)
     except TrialsAborted as exc:
-        block = _sample_block(exc.records, {"error": "no manual passes: the trials were cut short"}, incidents,
-                              sys_.spectra_missed() - missed_before)
-        block["aborted"] = str(exc)
-        raise CampaignAborted(str(exc), sample, block) from exc
+        raise aborted(exc.records, exc, "no manual passes: the trials were cut short") from exc
     auto = _scan_spectra([s for s in sys_.take_spectra() if s.sample_id == sample], records)
     try:
         manual = manual_passes(sys_, sample, cfg, incidents)
     except ClientError as exc:
-        block = _sample_block(records, {"error": f"manual passes cut short: {exc}"}, incidents,
-                              sys_.spectra_missed() - missed_before)
-        block["aborted"] = str(exc)
-        raise CampaignAborted(str(exc), sample, block) from exc
-    return _sample_block(records, spectra_figures(manual, auto), incidents, sys_.spectra_missed() - missed_before)
+        raise aborted(records, exc, f"manual passes cut short: {exc}") from exc
+    return block(records, spectra_figures(manual, auto))
 
 
 def _spread_trials(cfg: EvalConfig, servo: ServoConfig, name: str, servo_args: str,
