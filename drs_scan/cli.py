@@ -14,13 +14,17 @@ from common.errors import DrsError
 from common.logs import setup_logging
 
 from . import commands
+from .commands._groups import order_help
 
 log = logging.getLogger(__name__)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full ``drs`` parser with every subcommand module registered."""
-    parser = argparse.ArgumentParser(prog="drs", description="drs-scan: robotic DRS scanning")
+    parser = argparse.ArgumentParser(
+        prog="drs", description="drs-scan: robotic DRS scanning",
+        epilog="Operating commands come first; `drs sim --help` lists the twin and testing tools, "
+               "`drs bench --help` the benchmarks.")
     parser.add_argument("--log-level", default=None, help="logging level (default from DRS_LOG_LEVEL)")
     parser.add_argument("--connect", action="append", default=[],
                         help="Zenoh endpoint to connect to (default: DRS_ZENOH_CONNECT or the local launch)")
@@ -30,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         module = importlib.import_module(f"{commands.__name__}.{info.name}")
         module.register(sub)
+    order_help(sub)
     return parser
 
 

@@ -1,17 +1,18 @@
 """Fault injection from the command line, two hosts, and the soak benchmark.
 
-- ``drs fault flood --key K [--count N] [--size B | --target]``: publish a burst on one key
+- ``drs sim fault flood --key K [--count N] [--size B | --target]``: publish a burst on one key
   (``--target``: valid ``Target`` messages, as the 10 000-message flood of the fault tests);
-- ``drs fault junk SERVICE [--count N] [--seed S]``: malformed and hostile payloads on every key
+- ``drs sim fault junk SERVICE [--count N] [--seed S]``: malformed and hostile payloads on every key
   the service subscribes to (``drs_scan.faults.SUBSCRIPTIONS``), queryables included;
-- ``drs fault signal SERVICE KILL|STOP|CONT [--set run_dir=...]``: signal a supervised service;
-- ``drs fault net up|down|cut|restore|starve [--rate R]|unstarve``: the two-namespace link
+- ``drs sim fault signal SERVICE KILL|STOP|CONT [--set run_dir=...]``: signal a supervised service;
+- ``drs sim fault net up|down|cut|restore|starve [--rate R]|unstarve``: the two-namespace link
   (``scripts/netns.sh``, needs root);
-- ``drs twohost up|down|scan|status``: the system on two hosts (network namespaces) with explicit
+- ``drs sim twohost up|down|scan|status``: the system on two hosts (network namespaces) with explicit
   Zenoh endpoints (:mod:`drs_scan.twohost`);
 - ``drs bench soak --duration-s S``: repeated scans with a fault every few minutes
   (``benchmarks/soak.py``).
 
+``drs fault`` and ``drs twohost`` are kept as aliases of ``drs sim fault`` and ``drs sim twohost``.
 Every command takes the global ``--connect`` (default: ``DRS_ZENOH_CONNECT`` or the local launch).
 """
 
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from ._bench_registry import add_bench, emit_json
+from ._groups import add_sim
 
 ROOT = Path(__file__).resolve().parents[2]
 SUBSCRIBING = ("robot_io", "servo", "spectro", "perception", "oracle", "recorder")
@@ -36,7 +38,19 @@ SIGNALS = {"KILL": signal.SIGKILL, "STOP": signal.SIGSTOP, "CONT": signal.SIGCON
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    fault = sub.add_parser("fault", help="inject faults into a running system (tests, soak, by hand)")
+    """Add ``sim fault``, ``sim twohost`` (and ``fault``, ``twohost`` as aliases) and ``bench soak``."""
+    add_sim(sub, "fault", "inject faults into a running system (tests, soak, by hand)", _fault_options)
+    add_sim(sub, "twohost", "the system on two hosts (network namespaces, explicit endpoints)", _twohost_options)
+
+    p = add_bench(sub, "soak", "repeated scans with a fault every few minutes (not for CI)", cmd_soak)
+    p.add_argument("--duration-s", type=float, default=3600.0, help="wall time to soak")
+    p.add_argument("--fault-every-s", type=float, default=180.0, help="wall time between faults")
+    p.add_argument("--run-dir", default="runs/soak")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="SoakConfig overrides")
+
+
+def _fault_options(fault: argparse.ArgumentParser) -> None:
     fsub = fault.add_subparsers(dest="fault", required=True, metavar="FAULT")
 
     p = fsub.add_parser("flood", help="publish a burst of messages on one key")
@@ -70,7 +84,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--suffix", default="", help="namespace name suffix (drs-robot<suffix>, drs-gpu<suffix>)")
     p.set_defaults(func=cmd_net)
 
-    twohost = sub.add_parser("twohost", help="the system on two hosts (network namespaces, explicit endpoints)")
+
+def _twohost_options(twohost: argparse.ArgumentParser) -> None:
     tsub = twohost.add_subparsers(dest="twohost", required=True, metavar="ACTION")
     for name, help_text in (("up", "create the namespaces and start the services in them"),
                             ("down", "stop the services and delete the namespaces"),
@@ -82,13 +97,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="TwoHostConfig overrides (e.g. real_time_factor=0.5)")
         p.add_argument("--keep-up", action="store_true", help="scan: leave the system running")
         p.set_defaults(func=cmd_twohost)
-
-    p = add_bench(sub, "soak", "repeated scans with a fault every few minutes (not for CI)", cmd_soak)
-    p.add_argument("--duration-s", type=float, default=3600.0, help="wall time to soak")
-    p.add_argument("--fault-every-s", type=float, default=180.0, help="wall time between faults")
-    p.add_argument("--run-dir", default="runs/soak")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="SoakConfig overrides")
 
 
 def _bus_config(args: argparse.Namespace) -> Any:

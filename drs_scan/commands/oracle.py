@@ -1,18 +1,19 @@
 """Oracle perception and closed-loop trials on the twin (test and evaluation tools).
 
-- ``drs oracle [--set key=value ...] [--listen EP]``: the oracle perception process
+- ``drs sim oracle [--set key=value ...] [--listen EP]``: the oracle perception process
   (:mod:`drs_scan.oracle`): truth in, perception-like features and height out.
-- ``drs twin-up``: launch robot_io on the twin with its cameras off, the oracle as perception
+- ``drs sim twin-up``: launch robot_io on the twin with its cameras off, the oracle as perception
   and (unless ``--no-servo``) servo, on free loopback ports; print the endpoints and stay up until
   SIGINT/SIGTERM (e.g. for ``drs --connect ... jacobian collect``, with ``--no-servo``).
-- ``drs twin-trials``: the same system, then :func:`drs_scan.trials.run_trials` on each sample;
+- ``drs sim twin-trials``: the same system, then :func:`drs_scan.trials.run_trials` on each sample;
   writes ``summary.json`` (campaign figures, per-trial rows, the command) and ``series.npz``.
-- ``drs twin-report SUMMARY.json ...``: markdown table rows of such campaigns (the tables of
+- ``drs sim twin-report SUMMARY.json ...``: markdown table rows of such campaigns (the tables of
   ``docs/servo.md``), the failed trials, and optionally k-means cluster switching.
 
 robot_io and servo run under supervisord (:mod:`drs_scan.launch`, ``drs up``'s launcher) in a run
 directory of their own; the oracle is a subprocess of this command (it is not one of the
 system's programs). Per-service settings: ``--robot-set``, ``--servo-set``, ``--oracle-set``.
+The old top-level names (``drs oracle``, ``drs twin-up``, ...) are kept as aliases.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from ._groups import add_sim
 
 log = logging.getLogger(__name__)
 
@@ -332,20 +335,20 @@ def _system_options(p: argparse.ArgumentParser, run_dir: str) -> None:
     p.add_argument("--oracle-set", action="append", default=[], metavar="KEY=VALUE", help="oracle override")
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``oracle``, ``twin-up``, ``twin-trials`` and ``twin-report``."""
-    p = sub.add_parser("oracle", help="oracle perception: features and height from simulation truth (testing)")
+def _oracle_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="OracleConfig override")
     p.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on")
     p.set_defaults(func=cmd_oracle)
 
-    p = sub.add_parser("twin-up", help="robot_io (twin, cameras off) + oracle perception (+ servo), until Ctrl-C")
+
+def _twin_up_options(p: argparse.ArgumentParser) -> None:
     _system_options(p, "runs/twin")
     p.add_argument("--no-servo", action="store_true",
                    help="no servo; robot_io moves without its token (Jacobian collection)")
     p.set_defaults(func=cmd_twin_up)
 
-    p = sub.add_parser("twin-trials", help="closed-loop approach + scan trials on the twin, oracle perception")
+
+def _twin_trials_options(p: argparse.ArgumentParser) -> None:
     _system_options(p, "runs/twin-trials")
     p.add_argument("--out", default="runs/twin-trials/out", help="directory for summary.json and series.npz")
     p.add_argument("--samples", nargs="+", default=list(SAMPLES), choices=SAMPLES)
@@ -355,9 +358,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed-mm-s", type=float, default=5.0)
     p.set_defaults(func=cmd_twin_trials)
 
-    p = sub.add_parser("twin-report", help="markdown table of twin-trials summaries")
-    p.add_argument("summaries", nargs="+", help="summary.json files of drs twin-trials")
+
+def _twin_report_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("summaries", nargs="+", help="summary.json files of drs sim twin-trials")
     p.add_argument("--names", nargs="*", default=[], help="row names (default: the directory names)")
     p.add_argument("--per-sample", action="store_true", help="a row per sample too")
     p.add_argument("--kmeans-model", default="", help="count k-means cluster switches along the trials")
     p.set_defaults(func=cmd_twin_report)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``sim oracle``, ``sim twin-up``, ``sim twin-trials`` and ``sim twin-report`` (and
+    their old top-level names as aliases)."""
+    add_sim(sub, "oracle", "oracle perception: features and height from simulation truth (testing)",
+            _oracle_options)
+    add_sim(sub, "twin-up", "robot_io (twin, cameras off) + oracle perception (+ servo), until Ctrl-C",
+            _twin_up_options)
+    add_sim(sub, "twin-trials", "closed-loop approach + scan trials on the twin, oracle perception",
+            _twin_trials_options)
+    add_sim(sub, "twin-report", "markdown table of twin-trials summaries", _twin_report_options)
