@@ -20,7 +20,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 
 PUMP_JOIN_S = 5.0
 """How long closing a bus waits for each key's pump thread to end (s, wall)."""
+TOKEN_ASK_EVERY_S = 1.0
+"""While :func:`wait_tokens` waits, how often it also asks which tokens are alive (s, wall)."""
 
 
 class QoS(enum.Enum):
@@ -190,8 +192,42 @@ class Bus(Protocol):
     def watch_liveliness(self, key: str) -> LivelinessWatch:
         """Track liveliness tokens matching ``key``."""
 
+    def alive_tokens(self, key: str, timeout_s: float = 1.0) -> set[str]:
+        """Ask once which liveliness tokens matching ``key`` are alive now (a liveliness query)."""
+
     def close(self) -> None:
         """Release everything."""
+
+
+def wait_tokens(bus: Bus, keys: Sequence[str], timeout_s: float) -> list[str]:
+    """Wait (wall time) until a liveliness token matching each of ``keys`` is alive; returns the
+    keys still without one at the deadline (empty: all seen). Two ways at once, as either alone
+    missed a token that was there on a loaded machine: a liveliness subscriber with history
+    (:meth:`Bus.watch_liveliness`) and, every :data:`TOKEN_ASK_EVERY_S`, a liveliness query
+    (:meth:`Bus.alive_tokens`) for the keys not seen yet."""
+    watches = {k: bus.watch_liveliness(k) for k in keys}
+    asked: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    next_ask = time.monotonic() + TOKEN_ASK_EVERY_S / 2
+    while True:
+        missing = [k for k, w in watches.items() if k not in asked and not w.alive()]
+        now = time.monotonic()
+        if not missing or now >= deadline:
+            return missing
+        if now >= next_ask:
+            asked.update(k for k in missing if bus.alive_tokens(k, timeout_s=min(TOKEN_ASK_EVERY_S, deadline - now)))
+            next_ask = time.monotonic() + TOKEN_ASK_EVERY_S
+        else:
+            time.sleep(0.02)
+
+
+def no_reply(key: str, timeout_s: float, waited_s: float) -> str:
+    """The message of a query that got no reply: how long it waited, and whether it was the
+    timeout or no queryable answering at all (Zenoh ends a query at once when none is known)."""
+    if waited_s < timeout_s - 0.05:
+        return (f"{key}: no reply after {waited_s:.1f} s (no queryable answered; the timeout was {timeout_s:g} s): "
+                "is the service running?")
+    return f"{key}: no reply within {timeout_s:g} s (waited {waited_s:.1f} s): is the service running?"
 
 
 def _payload_bytes(msg: Any) -> bytes:
@@ -344,6 +380,7 @@ class ZenohBus:
         self._pumps.append(pump)
 
     def query(self, key: str, request: Request, timeout_s: float = 5.0) -> Reply:
+        t0 = time.monotonic()
         replies = self.session.get(key, payload=codec.encode(request), timeout=timeout_s)
         for r in replies:
             if r.ok is None:
@@ -353,7 +390,7 @@ class ZenohBus:
                 return codec.decode(r.ok.payload.to_bytes(), Reply)
             except DecodeError as exc:
                 raise QueryError(f"{key}: undecodable reply: {exc}") from exc
-        raise QueryError(f"{key}: no reply within {timeout_s} s (is the service running?)")
+        raise QueryError(no_reply(key, timeout_s, time.monotonic() - t0))
 
     def declare_token(self, key: str) -> Any:
         token = self.session.liveliness().declare_token(key)
@@ -369,6 +406,9 @@ class ZenohBus:
 
         self._entities.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
         return watch
+
+    def alive_tokens(self, key: str, timeout_s: float = 1.0) -> set[str]:
+        return {str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout_s) if r.ok is not None}
 
     def close(self) -> None:
         if self._closed:
@@ -477,6 +517,9 @@ class FakeBus:
             if key_matches(key, token):
                 watch._set(token, True)
         return watch
+
+    def alive_tokens(self, key: str, timeout_s: float = 1.0) -> set[str]:
+        return {token for token in self.hub.tokens if key_matches(key, token)}
 
     def close(self) -> None:
         for token in list(self._tokens):

@@ -1,5 +1,7 @@
-"""A client of the running system for the CLI, the demo and the evaluation: queries with
-clear errors, waiting on stamped streams, and the twin's helpers (place, truth pixels).
+"""A client of the running system for the CLI, the demo and the evaluation: the one way the
+CLI joins the running system (:func:`service_bus`: open a session, wait until the services it
+needs are on the bus), queries with clear errors, waiting on stamped streams, and the twin's
+helpers (place, truth pixels).
 
 Waiting here is on bus events with wall-time timeouts (a client waits for a process);
 what is measured is always taken from message stamps (robot clock).
@@ -7,15 +9,17 @@ what is measured is always taken from message stamps (robot clock).
 
 from __future__ import annotations
 
+import argparse
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, TypeVar
 
 import numpy as np
 
 from common import codec
-from common.bus import Bus, Inbox
+from common.bus import Bus, BusConfig, Inbox, ZenohBus, wait_tokens
 from common.errors import DrsError, QueryError
 from common.keys import Keys
 from common.schemas import Features, Height, Request, SimTruth
@@ -24,8 +28,75 @@ log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 
+DISCOVER_S = 20.0
+"""How long a CLI command waits for the services it needs to be on the bus by default (s, wall)."""
+
+
 class ClientError(DrsError):
     """A command to the running system failed or timed out."""
+
+
+class ServiceMissing(ClientError):
+    """A service the command needs has no liveliness token on the bus."""
+
+
+def cli_bus_config(args: argparse.Namespace) -> BusConfig:
+    """Where a ``drs`` command joins the system: ``--connect``, else ``DRS_ZENOH_CONNECT``, else
+    ``DRS_ZENOH_CONFIG``, else the local launch (every endpoint of ``deploy/launch.yaml``, with
+    the command's ``--set`` overrides if it has them). Connecting to the endpoints, not relying
+    on multicast scouting, is what lets a command right after ``drs up`` find the services."""
+    env = args.env
+    connect = list(args.connect or env.zenoh_connect)
+    if not connect and not env.zenoh_config:
+        from .launch import load_launch_config
+
+        connect = load_launch_config(list(getattr(args, "set", None) or [])).endpoints()
+    return BusConfig(connect=connect, config_file=env.zenoh_config, key_prefix=env.key_prefix)
+
+
+def add_discover_option(p: argparse.ArgumentParser, default_s: float = DISCOVER_S) -> None:
+    """The ``--discover-s`` option of a command that needs a service on the bus."""
+    p.add_argument("--discover-s", type=float, default=default_s,
+                   help=f"how long to wait for the service's liveliness token (s, default {default_s:g})")
+
+
+def wait_for_services(bus: Bus, keys: Keys, services: Sequence[str], timeout_s: float, where: str = "") -> float:
+    """Wait until each of ``services`` has its liveliness token ``<prefix>/alive/<service>`` on
+    the bus (:func:`common.bus.wait_tokens`); returns the wall seconds it took. Raises
+    :class:`ServiceMissing` naming the tokens not seen, how long it waited and where it looked."""
+    t0 = time.monotonic()
+    missing = wait_tokens(bus, [keys.alive(s) for s in services], timeout_s)
+    waited = time.monotonic() - t0
+    if missing:
+        names = ", ".join(k.rsplit("/", 1)[-1] for k in missing)
+        raise ServiceMissing(
+            f"{names} not on the bus: no liveliness token {', '.join(missing)} after waiting {waited:.1f} s"
+            f"{f' (connected to {where})' if where else ''}; is the system up (`drs status`)? "
+            "--discover-s waits longer")
+    log.debug("services %s on the bus after %.2f s", list(services), waited)
+    return waited
+
+
+@contextmanager
+def cli_bus(args: argparse.Namespace) -> Iterator[tuple[ZenohBus, Keys, str]]:
+    """A session where :func:`cli_bus_config` says, closed when the block ends; yields the bus,
+    the keys and where it connected (for messages)."""
+    cfg = cli_bus_config(args)
+    where = ", ".join(cfg.connect) or (f"the Zenoh configuration {cfg.config_file}" if cfg.config_file else "")
+    with ZenohBus(cfg) as bus:
+        yield bus, Keys(cfg.key_prefix), where
+
+
+@contextmanager
+def service_bus(args: argparse.Namespace, services: Sequence[str],
+                timeout_s: float | None = None) -> Iterator[tuple[ZenohBus, Keys]]:
+    """The one way a ``drs`` command talks to the running system: :func:`cli_bus`, once each of
+    ``services`` is on the bus (:func:`wait_for_services`, for ``timeout_s``, default the
+    command's ``--discover-s``); yields the bus and the keys."""
+    wait_s = timeout_s if timeout_s is not None else float(getattr(args, "discover_s", DISCOVER_S))
+    with cli_bus(args) as (bus, keys, where):
+        wait_for_services(bus, keys, services, wait_s, where)
+        yield bus, keys
 
 
 class SystemClient:

@@ -353,6 +353,9 @@ class DelayingBus:
     def watch_liveliness(self, key: str) -> LivelinessWatch:
         return self.inner.watch_liveliness(key)
 
+    def alive_tokens(self, key: str, timeout_s: float = 1.0) -> set[str]:
+        return self.inner.alive_tokens(key, timeout_s)
+
     def close(self) -> None:
         """Stop the delay thread (pending messages are dropped); the inner bus stays open."""
         with self._cv:

@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common.bus import Bus, BusConfig, ZenohBus
+from common.bus import Bus, BusConfig, ZenohBus, wait_tokens
 from common.config import load_config
 from common.errors import DrsError
 from common.keys import Keys
@@ -223,15 +223,14 @@ def client_bus_config(cfg: LaunchConfig, connect: list[str] | None = None) -> Bu
 
 
 def wait_alive(bus: Bus, keys: Keys, services: list[str], timeout_s: float) -> None:
-    """Wait until every service's liveliness token is seen (wall time: this is start-up)."""
-    watches = {s: bus.watch_liveliness(keys.alive(s)) for s in services}
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        missing = [s for s, w in watches.items() if not w.alive()]
-        if not missing:
-            return
-        time.sleep(0.1)
-    raise LaunchError(f"services not alive after {timeout_s:.0f} s: {missing} (see logs in the run directory)")
+    """Wait until every service's liveliness token is seen (wall time: this is start-up;
+    :func:`common.bus.wait_tokens`)."""
+    t0 = time.monotonic()
+    missing = wait_tokens(bus, [keys.alive(s) for s in services], timeout_s)
+    if missing:
+        names = [k.rsplit("/", 1)[-1] for k in missing]
+        raise LaunchError(f"services not alive after {time.monotonic() - t0:.0f} s: {names} "
+                          f"(no liveliness token {', '.join(missing)}; see logs in the run directory)")
 
 
 def program_states(sup: Supervisor) -> dict[str, tuple[str, int | None]]:

@@ -99,35 +99,24 @@ def _twohost_options(twohost: argparse.ArgumentParser) -> None:
         p.set_defaults(func=cmd_twohost)
 
 
-def _bus_config(args: argparse.Namespace) -> Any:
-    from common.bus import BusConfig
+def _wait_for_peer(bus: Any, keys: Any, timeout_s: float, service: str = "*") -> bool:
+    """True once a liveliness token of ``service`` (any service by default) is on the bus."""
+    from common.bus import wait_tokens
 
-    env = args.env
-    return BusConfig(connect=args.connect or env.zenoh_connect, config_file=env.zenoh_config,
-                     key_prefix=env.key_prefix)
-
-
-def _wait_for_peer(bus: Any, keys: Any, timeout_s: float) -> bool:
-    watch = bus.watch_liveliness(keys.alive("*"))
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not watch.alive():
-        time.sleep(0.05)
-    return watch.alive()
+    return not wait_tokens(bus, [keys.alive(service)], timeout_s)
 
 
 def cmd_flood(args: argparse.Namespace) -> int:
     """``drs fault flood``: prints ``{"key", "sent", "wall_s"}`` (and, with ``--estop-after``,
     first ``{"estop_sent_robot_ns": ...}``)."""
-    from common.bus import QoS, ZenohBus
-    from common.keys import Keys
+    from common.bus import QoS
     from common.schemas import EStop, Target
 
     from .. import faults
+    from ..client import cli_bus
 
-    cfg = _bus_config(args)
-    keys = Keys(cfg.key_prefix)
     qos = {"data": QoS.DATA, "image": QoS.IMAGE, "control": QoS.CONTROL}[args.qos]
-    with ZenohBus(cfg) as bus:
+    with cli_bus(args) as (bus, keys, _):
         seen = _wait_for_peer(bus, keys, args.discover_s)
         trace = faults.StateTrace(bus.subscribe(keys.robot_state, capacity=64)) if args.estop_after else None
         if args.target:
@@ -149,15 +138,11 @@ def cmd_flood(args: argparse.Namespace) -> int:
 
 def cmd_junk(args: argparse.Namespace) -> int:
     """``drs fault junk``: prints the number of payloads sent per key and the queries answered."""
-    from common.bus import ZenohBus
-    from common.keys import Keys
-
     from .. import faults
+    from ..client import cli_bus
 
-    cfg = _bus_config(args)
-    keys = Keys(cfg.key_prefix)
-    with ZenohBus(cfg) as bus:
-        _wait_for_peer(bus, keys, 2.0)
+    with cli_bus(args) as (bus, keys, _):
+        _wait_for_peer(bus, keys, 2.0, args.service)
         report = faults.send_junk(bus, keys, args.service, args.count, args.seed, queries=not args.skip_queries)
     print(json.dumps(report, sort_keys=True))
     return 0 if not report.get("unanswered") else 1

@@ -7,11 +7,12 @@ import json
 import time
 
 from common import codec
-from common.bus import ZenohBus
-from common.keys import Keys
+from common.bus import wait_tokens
+from common.errors import DrsError
 from common.schemas import Request, ServoStatus
 
 from .. import launch
+from ..client import add_discover_option, cli_bus
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("status", help="supervisor states, liveliness, robot and servo status")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_discover_option(p, 3.0)
     p.set_defaults(func=cmd_status)
 
 
@@ -46,21 +48,23 @@ def cmd_down(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bus_snapshot(cfg: launch.LaunchConfig, connect: list[str]) -> dict[str, object]:
-    keys = Keys()
+def _bus_snapshot(args: argparse.Namespace, cfg: launch.LaunchConfig) -> dict[str, object]:
+    """Liveliness, robot_io's status and servo's latest status; each launched service gets up to
+    ``--discover-s`` to show its token (one missing is reported, not an error)."""
     out: dict[str, object] = {}
-    with ZenohBus(launch.client_bus_config(cfg, connect)) as bus:
-        watch = bus.watch_liveliness(keys.alive("*"))
+    with cli_bus(args) as (bus, keys, _):
         status_box = bus.subscribe(keys.servo_status, capacity=1)
-        deadline = time.monotonic() + 1.5
-        while time.monotonic() < deadline and not status_box.latest():
-            time.sleep(0.05)
-        out["alive"] = sorted(k.rsplit("/", 1)[-1] for k in watch.alive_keys())
+        watch = bus.watch_liveliness(keys.alive("*"))
+        wait_tokens(bus, [keys.alive(s) for s in cfg.services], args.discover_s)
+        out["alive"] = sorted(k.rsplit("/", 1)[-1] for k in watch.alive_keys() | bus.alive_tokens(keys.alive("*")))
         try:
             out["robot"] = bus.query(keys.robot_cmd("status"), Request("status"), timeout_s=2.0).data
-        except Exception as exc:  # noqa: BLE001 - reported, not swallowed
+        except DrsError as exc:
             out["robot"] = f"unavailable: {exc}"
-        got = status_box.latest()
+        deadline = time.monotonic() + 1.5
+        got = None
+        while got is None and time.monotonic() < deadline:
+            got = status_box.recv(timeout_s=0.1)
         if got is not None:
             st = codec.DecodeCounter().decode(got.key, got.payload, ServoStatus)
             out["servo"] = codec.to_jsonable(st) if st else "malformed"
@@ -70,7 +74,7 @@ def _bus_snapshot(cfg: launch.LaunchConfig, connect: list[str]) -> dict[str, obj
 def cmd_status(args: argparse.Namespace) -> int:
     cfg = launch.load_launch_config(args.set)
     snap = launch.describe(cfg)
-    snap.update(_bus_snapshot(cfg, args.connect or args.env.zenoh_connect))
+    snap.update(_bus_snapshot(args, cfg))
     if args.json:
         print(json.dumps(snap, indent=2, default=str))
     else:

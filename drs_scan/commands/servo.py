@@ -18,25 +18,14 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+from ..client import ServiceMissing, add_discover_option, cli_bus, service_bus, wait_for_services
 from ._bench_registry import add_bench, emit_json
-
-
-def bus_config(args: argparse.Namespace) -> Any:
-    """Bus settings of a CLI client: ``--connect``, else ``DRS_ZENOH_CONNECT``/``DRS_ZENOH_CONFIG``."""
-    from common.bus import BusConfig
-
-    env = args.env
-    return BusConfig(connect=args.connect or env.zenoh_connect, config_file=env.zenoh_config,
-                     key_prefix=env.key_prefix)
-
 
 # ---------------------------------------------------------------------------- drs line
 
 
 def cmd_line(args: argparse.Namespace) -> int:
-    """Publish a target line; optionally wait for its outcome."""
-    from common.bus import ZenohBus
-    from common.keys import Keys
+    """Publish a target line once servo is on the bus; optionally wait for its outcome."""
     from common.schemas import Target
     from services.servo.config import TargetLimits
     from services.servo.target import validate_target
@@ -45,15 +34,8 @@ def cmd_line(args: argparse.Namespace) -> int:
                     args.id or f"line-{uuid.uuid4().hex[:8]}", args.sample)
     if not args.no_check:
         validate_target(target, TargetLimits())  # servo checks again; this only fails early
-    cfg = bus_config(args)
-    keys = Keys(cfg.key_prefix)
-    with ZenohBus(cfg) as bus:
+    with service_bus(args, ["servo"]) as (bus, keys):
         status = bus.subscribe(keys.servo_status, capacity=4096)
-        watch = bus.watch_liveliness(keys.alive("servo"))
-        _wait_wall(watch.alive, args.discover_s)
-        if not watch.alive():
-            print(f"drs line: servo is not alive on the bus (waited {args.discover_s} s)", file=sys.stderr)
-            return 1
         bus.publish(keys.target, target)
         print(json.dumps({"published": target.line_id, "start_px": target.start_px, "end_px": target.end_px,
                           "speed_mm_s": target.speed_mm_s}))
@@ -62,12 +44,6 @@ def cmd_line(args: argparse.Namespace) -> int:
         outcome = wait_outcome(status, target.line_id, args.timeout_s)
     print(json.dumps(outcome))
     return 0 if outcome["outcome"] == "done" else 1
-
-
-def _wait_wall(cond: Any, timeout_s: float) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not cond():
-        time.sleep(0.05)
 
 
 def wait_outcome(status_inbox: Any, line_id: str, timeout_s: float) -> dict[str, Any]:
@@ -105,22 +81,25 @@ def wait_outcome(status_inbox: Any, line_id: str, timeout_s: float) -> dict[str,
 
 
 def cmd_estop(args: argparse.Namespace) -> int:
-    """Engage (default) or release the latched e-stop."""
-    from common.bus import QoS, ZenohBus
-    from common.keys import Keys
+    """Engage (default) or release the latched e-stop once robot_io is on the bus; sent even
+    when it is not seen within ``--discover-s`` (then the command fails, saying so)."""
+    from common.bus import QoS
     from common.schemas import EStop
 
-    cfg = bus_config(args)
-    keys = Keys(cfg.key_prefix)
     msg = EStop(engage=not args.release, reason=args.reason, source="drs-cli")
-    with ZenohBus(cfg) as bus:
-        watch = bus.watch_liveliness(keys.alive("robot_io"))
-        _wait_wall(watch.alive, args.discover_s)
+    missing: ServiceMissing | None = None
+    with cli_bus(args) as (bus, keys, where):
+        try:
+            wait_for_services(bus, keys, ["robot_io"], args.discover_s, where)
+        except ServiceMissing as exc:
+            missing = exc
         for _ in range(args.repeat):  # a few copies: an e-stop must not be lost to a fresh link
             bus.publish(keys.estop, msg, QoS.CONTROL)
             time.sleep(0.05)
     print(json.dumps({"estop": "released" if args.release else "engaged", "reason": args.reason,
-                      "robot_io_seen": watch.alive()}))
+                      "robot_io_seen": missing is None}))
+    if missing is not None:
+        raise ServiceMissing(f"e-stop sent, but {missing}")
     return 0
 
 
@@ -143,12 +122,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
         data, raw = collect(PlantLink(FakePlant(PlantConfig(seed=args.seed))), cfg, iter(bar))
     else:
-        from common.bus import ZenohBus
-        from common.keys import Keys
-
-        bcfg = bus_config(args)
-        with ZenohBus(bcfg) as bus:
-            link = BusLink(bus, Keys(bcfg.key_prefix))
+        with service_bus(args, ["robot_io", "perception"]) as (bus, keys):
+            link = BusLink(bus, keys)
             if args.reset:
                 link.reset()
             data, raw = collect(link, cfg, iter(bar))
@@ -280,15 +255,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sample", default="", help="sample id (selects the mixer tuning)")
     p.add_argument("--wait", action="store_true", help="wait for done/aborted and print the outcome")
     p.add_argument("--timeout-s", type=float, default=180.0, help="--wait limit (wall time)")
-    p.add_argument("--discover-s", type=float, default=5.0, help="how long to look for servo on the bus")
+    add_discover_option(p)
     p.add_argument("--no-check", action="store_true", help="send even if it fails validation (testing)")
     p.set_defaults(func=cmd_line)
 
     p = sub.add_parser("estop", help="engage (or --release) the latched emergency stop")
     p.add_argument("--release", action="store_true")
     p.add_argument("--reason", default="operator")
-    p.add_argument("--repeat", type=int, default=3)
-    p.add_argument("--discover-s", type=float, default=2.0)
+    p.add_argument("--repeat", type=int, default=3, help="copies to publish, 50 ms apart")
+    add_discover_option(p, 5.0)
     p.set_defaults(func=cmd_estop)
 
     j = sub.add_parser("jacobian", help="image-Jacobian data and models")
@@ -306,6 +281,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--speed-mm-s", type=float, nargs=2, default=[5.0, 20.0])
     c.add_argument("--reset", action="store_true", help="reset robot_io first")
     c.add_argument("--seed", type=int, default=0)
+    add_discover_option(c)
     c.set_defaults(func=cmd_collect)
     f = jsub.add_parser("fit", help="fit an inverse-Jacobian model")
     f.add_argument("--method", choices=("gmm-lls", "kmeans-lls", "analytic"), required=True)

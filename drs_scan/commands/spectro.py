@@ -17,27 +17,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from ..client import add_discover_option
 from ._bench_registry import add_bench, emit_json
 
 
-def _bus_config(args: argparse.Namespace) -> Any:
-    from common.bus import BusConfig
-
-    env = args.env
-    return BusConfig(connect=args.connect or env.zenoh_connect, config_file=env.zenoh_config,
-                     key_prefix=env.key_prefix)
-
-
 def _query(args: argparse.Namespace, command: str, request_args: dict[str, Any]) -> int:
-    """Ask ``drs/spectro/cmd/<command>``; print the reply as JSON; 0 if ok, 1 if refused."""
-    from common.bus import ZenohBus
-    from common.keys import Keys
+    """Ask ``drs/spectro/cmd/<command>`` once spectro is on the bus; print the reply as JSON; 0
+    if ok, 1 if refused."""
     from common.schemas import Request
 
-    bus_cfg = _bus_config(args)
-    with ZenohBus(bus_cfg) as bus:
-        reply = bus.query(Keys(bus_cfg.key_prefix).spectro_cmd(command), Request(command, request_args),
-                          timeout_s=args.timeout_s)
+    from ..client import service_bus
+
+    with service_bus(args, ["spectro"]) as (bus, keys):
+        reply = bus.query(keys.spectro_cmd(command), Request(command, request_args), timeout_s=args.timeout_s)
     if not reply.ok:
         print(f"drs: {command} refused: {reply.error}", file=sys.stderr)
         return 1
@@ -106,7 +98,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="take a dark or white reference on the running spectro service")
     p.add_argument("kind", choices=["dark", "white"], help="dark: light off; white: probe on the Spectralon tile")
     p.add_argument("--averages", type=int, default=None, help="exposures to average (default: service config)")
-    p.add_argument("--timeout-s", type=float, default=30.0)
+    p.add_argument("--timeout-s", type=float, default=30.0, help="how long to wait for the reply (s)")
+    add_discover_option(p)
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("compare", help="compare manual and automatic spectra per sample (seed Table II, Fig. 8)")
@@ -137,7 +130,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_simulate)
 
     p = sp.add_parser("status", help="status of the running spectro service")
-    p.add_argument("--timeout-s", type=float, default=10.0)
+    p.add_argument("--timeout-s", type=float, default=10.0, help="how long to wait for the reply (s)")
+    add_discover_option(p)
     p.set_defaults(func=cmd_status)
 
     p = sp.add_parser("figures", help="write the forward-model figures (docs/img/spectro_*.png)")
