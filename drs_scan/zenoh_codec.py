@@ -6,17 +6,22 @@ pyproject.toml under the entry points ``zenoh_cli.codecs.encoders``/``decoders``
     zenoh get --encoder drs --decoder drs -s drs/robot/cmd/status -v '{}'
     zenoh subscribe --decoder drs -k 'drs/**'
 
-``encode(key, value)`` turns JSON text into the msgpack message that belongs on ``key`` (the
+``to_payload(key, value)`` turns JSON text into the msgpack message that belongs on ``key`` (the
 message type comes from the key, or from a ``"_schema"`` field); targets also take the short
 form (``start``/``end``/``id``). Command keys (``.../cmd/<name>``) take the request's ``args``
-as the JSON object (or a full ``{"command", "args"}``). ``decode(key, payload)`` prints any drs
-message as one JSON line, with images and long arrays summarised; a payload that is not a drs
-message is shown as JSON text if it is, else as its size and the reason.
+as the JSON object (or a full ``{"command", "args"}``). ``encode``, the plug-in, does the same
+for the CLI: a bad value ends the command with one line on stderr naming the key and the field,
+what it expected and what it got (``drs/servo/target: field 'start_px[0]': expected a number,
+got str``), and exit status 2, no traceback (with ``put --line``, the first bad line ends the
+stream). ``decode(key, payload)`` prints any drs message as one JSON line, with images and long
+arrays summarised; a payload that is not a drs message is shown as JSON text if it is, else as
+its size and the reason.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from typing import Any
 
 import numpy as np
@@ -74,7 +79,30 @@ def _command_name(key: str) -> str | None:
     return None
 
 
+class BadValue(SystemExit):
+    """A value the ``drs`` encoder cannot turn into a message: ends the ``zenoh`` command with
+    its one-line reason on stderr and exit status 2 (SystemExit: the CLI does not catch it)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(2)
+        self.reason = reason
+
+    def __str__(self) -> str:
+        return self.reason
+
+
 def encode(key: str, value: str) -> bytes:
+    """The ``zenoh --encoder drs`` plug-in: :func:`to_payload`, a bad value reported in one line
+    on stderr and the command ended with :class:`BadValue` (exit status 2)."""
+    try:
+        return to_payload(key, value)
+    except EncodeError as exc:
+        reason = f"zenoh --encoder drs: {exc}"
+        print(reason, file=sys.stderr, flush=True)
+        raise BadValue(reason) from None
+
+
+def to_payload(key: str, value: str) -> bytes:
     """JSON text → the drs msgpack message for ``key`` (raises EncodeError with the reason)."""
     key, text = str(key), value.strip()
     if _suffix_type(key) is Target:

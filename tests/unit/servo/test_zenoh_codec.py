@@ -50,7 +50,7 @@ def test_command_keys_take_args_or_a_full_request() -> None:
 ])
 def test_encode_errors_name_the_problem(key: str, value: str, text: str) -> None:
     with pytest.raises(EncodeError) as info:
-        zenoh_codec.encode(key, value)
+        zenoh_codec.to_payload(key, value)
     assert text in str(info.value)
 
 
