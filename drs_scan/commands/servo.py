@@ -122,7 +122,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
         data, raw = collect(PlantLink(FakePlant(PlantConfig(seed=args.seed))), cfg, iter(bar))
     else:
-        with service_bus(args, ["robot_io", "perception"]) as (bus, keys):
+        with service_bus(args, ["robot_io"]) as (bus, keys):  # perception may be the oracle
             link = BusLink(bus, keys)
             if args.reset:
                 link.reset()

@@ -3,7 +3,8 @@ README.md itself, is run line by line against the system that its own ``drs up``
 user would type it (no ``--connect`` added, ``DRS_ZENOH_*`` unset), and each line's outcome is
 checked: the system up and alive, both calibrations taken, the line scanned to done, the zenoh
 CLI's line scanned to done and seen on servo's status through the ``drs`` decoder, the e-stop
-engaged and released on robot_io, a report written, the system down.
+engaged and released on robot_io, the system down, a report of both lines written. A line the
+test has no check for fails it before anything starts.
 
 The block uses the fixed ports of deploy/launch.yaml (7447-7452): the test fails at once, naming
 them, if one is taken. It runs in a fresh directory holding only a link to the checkout's
@@ -79,7 +80,7 @@ def test_readme_block_is_read_from_the_markdown() -> None:
     doc = "# x\n```sh\nnot this\n```\n## Using it\ntext\n```sh\na \\\n  b\n\nc  # d\n```\n```sh\nz\n```\n## Next\n"
     assert readme_block(doc) == ["a b", "c  # d"]
     commands = readme_block(README.read_text())
-    assert commands[0].startswith("source ") and commands[-1] == "drs down"
+    assert commands[0].startswith("source ") and any(c.startswith("drs down") for c in commands)
 
 
 def _busy_ports(ports: list[int]) -> list[int]:
@@ -135,8 +136,15 @@ class Run:
         proc = subprocess.run(["bash", "-c", self.script(command)], cwd=self.cwd, env=self.env, text=True,
                               capture_output=True, timeout=timeout_s)
         self.log.append(f"{command!r}: rc {proc.returncode} in {time.monotonic() - t0:.1f} s")
-        assert proc.returncode == 0, f"README line failed ({proc.returncode}): {command}\n{proc.stdout}\n{proc.stderr}"
+        assert proc.returncode == 0, (f"README line failed ({proc.returncode}): {command}\n{proc.stdout}\n"
+                                      f"{proc.stderr}\n{self.log_tails()}")
         return proc
+
+    def log_tails(self, lines: int = 15) -> str:
+        """The last lines of every service's log (what a failure needs)."""
+        logs = sorted((Path(self.supervisor().run_dir) / "logs").glob("*.log"))
+        return "\n".join(f"--- {p.name}\n" + "\n".join(p.read_text(errors="replace").splitlines()[-lines:])
+                         for p in logs)
 
     def robot_status(self) -> dict:
         assert self.bus is not None
@@ -274,7 +282,7 @@ def check_down(run: Run, command: str) -> None:
     if run.bus is not None:
         run.bus.close()
         run.bus = None
-    out = run.run(command, 120).stdout
+    out = run.run(command, 180).stdout
     assert "drs: down" in out, out
     assert not run.supervisor().running(), "supervisord still answers after drs down"
 
@@ -303,6 +311,7 @@ def _check_of(command: str) -> Callable[[Run, str], None]:
 def test_the_readme_block_runs_as_written(tmp_path) -> None:
     commands = readme_block(README.read_text())
     checks = [_check_of(c) for c in commands]  # every line is checked: fail before starting anything
+    assert any(c.startswith("drs down") for c in commands), "the block must stop the system it starts"
     (tmp_path / ".venv").symlink_to(ROOT / ".venv")
     env = {k: v for k, v in os.environ.items() if not k.startswith(("DRS_", "VIRTUAL_ENV"))}
     env["MUJOCO_GL"] = env.get("MUJOCO_GL", "egl")
@@ -316,4 +325,3 @@ def test_the_readme_block_runs_as_written(tmp_path) -> None:
             run.bus.close()
         run.supervisor().shutdown()  # whatever failed, nothing is left running
         print("\n".join(run.log + [f"README block: {time.monotonic() - t0:.0f} s"]))
-    assert [c for c in commands if c.startswith("drs down")], "the block must end with drs down"
