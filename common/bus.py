@@ -201,10 +201,11 @@ class Bus(Protocol):
 
 def wait_tokens(bus: Bus, keys: Sequence[str], timeout_s: float) -> list[str]:
     """Wait (wall time) until a liveliness token matching each of ``keys`` is alive; returns the
-    keys still without one at the deadline (empty: all seen). Two ways at once, as either alone
-    missed a token that was there on a loaded machine: a liveliness subscriber with history
-    (:meth:`Bus.watch_liveliness`) and, every :data:`TOKEN_ASK_EVERY_S`, a liveliness query
-    (:meth:`Bus.alive_tokens`) for the keys not seen yet."""
+    keys still without one at the deadline (empty: all seen). Two ways at once: a liveliness
+    subscriber with history (:meth:`Bus.watch_liveliness`) and, every :data:`TOKEN_ASK_EVERY_S`
+    until the deadline, a liveliness query (:meth:`Bus.alive_tokens`) for the keys not seen yet,
+    so a token the subscriber misses on a loaded machine (a false "servo is not alive" was
+    reported in issue 28) is still found."""
     watches = {k: bus.watch_liveliness(k) for k in keys}
     asked: set[str] = set()
     deadline = time.monotonic() + timeout_s

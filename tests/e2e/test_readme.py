@@ -35,7 +35,7 @@ from common.keys import Keys
 from common.schemas import Request
 from drs_scan import launch
 
-pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(1200)]  # 632 s once at load average 20-58
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
