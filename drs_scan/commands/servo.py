@@ -21,6 +21,15 @@ from typing import Any
 from ..client import ServiceMissing, add_discover_option, cli_bus, service_bus, wait_for_services
 from ._bench_registry import add_bench, emit_json
 
+
+def bus_config(args: argparse.Namespace) -> Any:
+    """Bus settings of a CLI client (:func:`drs_scan.client.cli_bus_config`; kept for commands
+    that use it: a new one joins with :func:`drs_scan.client.service_bus`)."""
+    from ..client import cli_bus_config
+
+    return cli_bus_config(args)
+
+
 # ---------------------------------------------------------------------------- drs line
 
 
@@ -44,6 +53,12 @@ def cmd_line(args: argparse.Namespace) -> int:
         outcome = wait_outcome(status, target.line_id, args.timeout_s)
     print(json.dumps(outcome))
     return 0 if outcome["outcome"] == "done" else 1
+
+
+def _wait_wall(cond: Any, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not cond():
+        time.sleep(0.05)
 
 
 def wait_outcome(status_inbox: Any, line_id: str, timeout_s: float) -> dict[str, Any]:
