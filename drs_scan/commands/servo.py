@@ -269,7 +269,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id", default="", help="line id (default: a random one)")
     p.add_argument("--sample", default="", help="sample id (selects the mixer tuning)")
     p.add_argument("--wait", action="store_true", help="wait for done/aborted and print the outcome")
-    p.add_argument("--timeout-s", type=float, default=180.0, help="--wait limit (wall time)")
+    p.add_argument("--timeout-s", type=float, default=600.0,
+                   help="--wait limit (wall time; a line took over 180 s at a load average of 50)")
     add_discover_option(p)
     p.add_argument("--no-check", action="store_true", help="send even if it fails validation (testing)")
     p.set_defaults(func=cmd_line)
