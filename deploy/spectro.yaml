@@ -35,12 +35,15 @@ sim:
   model_step_nm: 2.0                  # optics computed on this grid, interpolated to pixels
   probe:
     fibre_core_radius_mm: 0.2
-    source_detector_mm: 1.0           # assumption (diffusion theory weak below ~1 mm)
+    source_detector_mm: 1.0           # assumption
     na: 0.22
+    face_n: 1.46                      # probe face index (assumption); the Monte Carlo table is built for it
     tip_radius_mm: 3.175              # 6.35 mm tip: 1 N = 32 kPa
-    points_per_fibre: 12
+    points_per_fibre: 96              # quadrature points per fibre face
+    pair_quantiles: 48                # representative source-detector distances
     specular_lobe_deg: 15.0           # assumption
     white_r_mm2: 0.06                 # Spectralon level at the probe (assumption, fitted)
+    table_path: ''                    # Monte Carlo reflectance table; empty: the shipped one
 
 seabreeze:
   backend: cseabreeze        # or pyseabreeze

@@ -5,7 +5,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iproute2 procps)
+# pocl-opencl-icd, ocl-icd-libopencl1: the OpenCL CPU runtime of the Monte Carlo (pmcxcl) that builds
+# and tests the spectrometer's reflectance table (services/spectro/mc_build.py).
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iproute2 procps
+              pocl-opencl-icd ocl-icd-libopencl1 ocl-icd-opencl-dev)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

@@ -6,6 +6,10 @@
   spectrum from the sim forward model;
 - ``drs spectro status``: the service's status; ``drs spectro figures --out DIR``: the model
   figures of ``docs/spectro.md``;
+- ``drs spectro build-lut [--contact-photons N] [--air-photons N] [--out FILE]``: the Monte Carlo
+  reflectance table (pmcxcl, extra ``mc``);
+- ``drs spectro reflectance --mua-mm A --musp-mm S [--core-diameter-mm D] [--sds-mm S] --json FILE``:
+  the probe's reflectance from the table;
 - ``drs bench spectro --json FILE``: processing throughput and end-to-end acquisition rate.
 """
 
@@ -93,12 +97,51 @@ def cmd_figures(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_build_lut(args: argparse.Namespace) -> int:
+    """``drs spectro build-lut``: run the white Monte Carlo and write the reflectance table."""
+    from services.spectro.mc_build import BuildSpec, MonteCarloUnavailable, build_table
+
+    spec = BuildSpec(photons={"contact": args.contact_photons, "air": args.air_photons}, batches=args.batches,
+                     na=args.na, n_probe_face=args.probe_face_n, seed=args.seed)
+    try:
+        meta = build_table(spec, Path(args.out), progress=lambda line: print(line, flush=True))
+    except MonteCarloUnavailable as exc:
+        print(f"drs: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({"out": args.out, "seconds": meta["seconds"], "boundaries": meta["boundaries"]}, indent=2))
+    return 0
+
+
+def cmd_reflectance(args: argparse.Namespace) -> int:
+    """``drs spectro reflectance``: fibre-averaged reflectance and collected fraction in contact."""
+    from services.spectro.mc_table import TableError
+    from services.spectro.probe_model import contact_reflectance
+
+    try:
+        result = contact_reflectance(args.mua_mm, args.musp_mm, core_diameter_mm=args.core_diameter_mm,
+                                     sds_mm=args.sds_mm, table_path=args.table)
+    except (TableError, ValueError) as exc:
+        print(f"drs: {exc}", file=sys.stderr)
+        return 1
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    print(f"mu_a {args.mua_mm} /mm, mu_s' {args.musp_mm} /mm: R {result['fibre_averaged_r_mm2']:.5g} /mm^2, "
+          f"collected {result['collected_fraction']:.4g} -> {args.json}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     """``drs bench spectro``."""
     from services.spectro.bench import run_bench
 
     emit_json(run_bench(duration_s=args.duration_s, rate_hz=args.rate_hz), args.json)
     return 0
+
+
+def _default_table() -> Path:
+    from services.spectro.mc_table import DEFAULT_TABLE_PATH
+
+    return DEFAULT_TABLE_PATH
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -144,6 +187,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="docs/img")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_figures)
+
+    p = sp.add_parser("build-lut", help="build the Monte Carlo reflectance table (needs pmcxcl: extra 'mc')")
+    p.add_argument("--contact-photons", type=int, default=1_500_000, help="photons, tissue against the probe face")
+    p.add_argument("--air-photons", type=int, default=500_000, help="photons, tissue against air (out of contact)")
+    p.add_argument("--batches", type=int, default=10, help="independent runs per boundary (for the errors)")
+    p.add_argument("--na", type=float, default=0.22, help="fibre numerical aperture")
+    p.add_argument("--probe-face-n", type=float, default=1.46, help="refractive index of the probe face")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default=str(_default_table()), help="table file (.npz)")
+    p.set_defaults(func=cmd_build_lut)
+
+    p = sp.add_parser("reflectance", help="the probe's reflectance in contact from the Monte Carlo table")
+    p.add_argument("--mua-mm", type=float, required=True, help="absorption coefficient, 1/mm")
+    p.add_argument("--musp-mm", type=float, required=True, help="reduced scattering coefficient, 1/mm")
+    p.add_argument("--core-diameter-mm", type=float, default=None, help="fibre core diameter (default: config)")
+    p.add_argument("--sds-mm", type=float, default=None, help="source-detector centre distance (default: config)")
+    p.add_argument("--table", default=None, help="table file (default: the shipped one)")
+    p.add_argument("--json", required=True, metavar="FILE")
+    p.set_defaults(func=cmd_reflectance)
 
     p = add_bench(sub, "spectro", "spectral processing throughput and end-to-end acquisition rate", cmd_bench)
     p.add_argument("--duration-s", type=float, default=3.0, help="wall seconds of each acquisition run")

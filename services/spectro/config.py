@@ -15,22 +15,30 @@ class ProbeConfig:
     """The fibre probe of the sim backend.
 
     Two fibres (source, detector) of core radius ``fibre_core_radius_mm`` at centre distance
-    ``source_detector_mm`` (**assumption** 1.0 mm: the diffusion model is evaluated where it is
-    fair, REFERENCE.md warns it is weak below ~1 mm), numerical aperture ``na`` (0.22,
-    REFERENCE.md), in a tip of radius ``tip_radius_mm`` (6.35 mm probe: 1 N ≈ 32 kPa).
-    ``points_per_fibre`` sets the quadrature over each fibre face. ``specular_lobe_deg`` widens
+    ``source_detector_mm`` (**assumption** 1.0 mm), numerical aperture ``na`` (0.22, REFERENCE.md),
+    in a tip of radius ``tip_radius_mm`` (6.35 mm probe: 1 N ≈ 32 kPa). ``face_n`` is the
+    refractive index of the probe face the tissue touches in contact (**assumption** 1.46: fused
+    silica cores, index-matched epoxy); the Monte Carlo table (``table_path``, empty: the shipped
+    ``services/spectro/data/mc_reflectance.npz``) was built for this NA and face index.
+    ``points_per_fibre`` sets the quadrature over each fibre face, reduced to
+    ``pair_quantiles`` representative source–detector distances. ``specular_lobe_deg`` widens
     the mirror reflection of a wet, slightly rough surface (**assumption**).
     ``white_r_mm2`` is the effective diffuse reflectance (mm⁻²) of the ~99 % Spectralon tile seen
-    by the probe in contact: it fixes the absolute level of ``mu_drs`` (**assumption**, fitted).
+    by the probe in contact, taken as a Lambertian emitter into the face (collected fraction
+    ``A_f (NA / face_n)² white_r_mm2``): it fixes the absolute level of ``mu_drs``
+    (**assumption**, fitted).
     """
 
     fibre_core_radius_mm: float = 0.2
     source_detector_mm: float = 1.0
     na: float = 0.22
+    face_n: float = 1.46
     tip_radius_mm: float = 3.175
-    points_per_fibre: int = 12
+    points_per_fibre: int = 96
+    pair_quantiles: int = 48
     specular_lobe_deg: float = 15.0
     white_r_mm2: float = 0.06
+    table_path: str = ""
 
 
 @dataclass

@@ -7,9 +7,11 @@ Chain (see ``docs/spectro.md`` for parameters and citations):
 2. **Tissue optics** at that surface point (:mod:`services.spectro.optics`): absorption and
    reduced scattering, modified by the sample's smooth spatial fields and by pressure
    (saturating in pressure, lagging with a time constant on the robot clock).
-3. **Probe geometry** (:class:`ProbeOptics`): source and detector fibre faces; in contact the
-   diffusion reflectance ``R(rho)`` (Farrell 1992) is averaged over point pairs of the two
-   faces; out of contact both faces project to discs that grow with height (NA 0.22), so
+3. **Probe geometry** (:class:`ProbeOptics`): source and detector fibre faces; the Monte Carlo
+   reflectance within the fibre's NA (:mod:`services.spectro.mc_table`: white Monte Carlo,
+   scaling relations, absorption per path length) is averaged over source–detector pairs of
+   the two faces, with the tissue against the probe face in contact and against air out of
+   contact; out of contact both faces project to discs that grow with height (NA 0.22), so
    short paths take over, collection falls ~1/h², Fresnel losses appear, and a specular
    reflection of the surface reaches the detector fibre.
 4. **Relative reflectance** ``mu_true = collected(sample) / collected(Spectralon in contact)``.
@@ -36,6 +38,7 @@ from common.schemas import SimTruth
 from . import optics
 from .config import ProbeConfig, SimSpectrometerConfig
 from .device import REFERENCE_KINDS, DeviceInfo
+from .mc_table import DEFAULT_TABLE_PATH, ReflectanceTable, load_table, pair_distance_quantiles
 
 _H = 6.62607015e-34
 _C = 2.99792458e8
@@ -49,14 +52,6 @@ def planck_relative(wavelength_nm: np.ndarray, temperature_k: float) -> np.ndarr
     """Grey-body spectral radiance (arbitrary units, per wavelength) of a lamp at ``temperature_k``."""
     lam = np.asarray(wavelength_nm, dtype=np.float64) * 1e-9
     return 1.0 / (lam**5 * np.expm1(_H * _C / (lam * _KB * temperature_k)))
-
-
-def sunflower_disc(n: int) -> np.ndarray:
-    """``n`` evenly spread points in the unit disc (Vogel's sunflower lattice), (n, 2)."""
-    i = np.arange(n) + 0.5
-    r = np.sqrt(i / n)
-    t = i * math.pi * (3.0 - math.sqrt(5.0))
-    return np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
 
 
 @dataclass
@@ -123,25 +118,53 @@ def pressure_target(force_n: float, in_contact: bool, tip_radius_mm: float,
 class ProbeOptics:
     """Collected fraction of source power (dimensionless) for the two-fibre probe."""
 
+    #: Air gap (mm) over which the boundary goes from the probe face to air (a thin liquid film).
+    CONTACT_FILM_MM = 0.02
+
     def __init__(self, probe: ProbeConfig) -> None:
-        if probe.points_per_fibre < 1:
-            raise ConfigError("probe.points_per_fibre must be >= 1")
+        if probe.points_per_fibre < 1 or probe.pair_quantiles < 1:
+            raise ConfigError("probe.points_per_fibre and probe.pair_quantiles must be >= 1")
+        if (probe.points_per_fibre**2) % probe.pair_quantiles:
+            raise ConfigError("probe.pair_quantiles must divide probe.points_per_fibre squared")
         self.cfg = probe
-        self._unit = sunflower_disc(probe.points_per_fibre)
         self.theta_rad = math.asin(probe.na)
         self.fibre_area_mm2 = math.pi * probe.fibre_core_radius_mm**2
         self.etendue_mm2 = self.fibre_area_mm2 * probe.na**2
+        self.table: ReflectanceTable = load_table(probe.table_path or str(DEFAULT_TABLE_PATH))
+        if abs(self.table.na - probe.na) > 1e-6:
+            raise ConfigError(f"the reflectance table was built for NA {self.table.na}, the probe has {probe.na}: "
+                              "rebuild it (drs spectro build-lut --na ...)")
+        self._pairs: tuple[float, np.ndarray] | None = None
 
     def face_radius_mm(self, gap_mm: float) -> float:
         """Radius of the illuminated (and of the viewed) disc on the surface at ``gap_mm``."""
         return self.cfg.fibre_core_radius_mm + gap_mm * math.tan(self.theta_rad)
 
     def pair_distances_mm(self, gap_mm: float) -> np.ndarray:
-        """Distances between quadrature points of the illuminated and the viewed disc, (K,)."""
-        r = self.face_radius_mm(gap_mm)
-        src = self._unit * r
-        det = self._unit * r + np.array([self.cfg.source_detector_mm, 0.0])
-        return np.linalg.norm(src[:, None, :] - det[None, :, :], axis=-1).ravel()
+        """Representative distances between the illuminated and the viewed disc, (pair_quantiles,)."""
+        if self._pairs is None or self._pairs[0] != gap_mm:
+            self._pairs = (gap_mm, pair_distance_quantiles(self.face_radius_mm(gap_mm), self.cfg.source_detector_mm,
+                                                           points=self.cfg.points_per_fibre,
+                                                           quantiles=self.cfg.pair_quantiles))
+        return self._pairs[1]
+
+    def diffuse_fraction(self, gap_mm: float, mu_a_mm: np.ndarray, mu_s_reduced_mm: np.ndarray,
+                         n: float) -> np.ndarray:
+        """Diffusely reflected light entering the detector fibre within its NA, per source power.
+
+        ``A_f <R_NA>``: the Monte Carlo reflectance within the NA averaged over the pairs; in
+        contact the tissue meets the probe face, with a gap it meets air (and the light enters
+        through it with Fresnel loss ``R_F``), blended over :attr:`CONTACT_FILM_MM`.
+        """
+        rho = self.pair_distances_mm(gap_mm)
+        w = math.exp(-gap_mm / self.CONTACT_FILM_MM)
+        r = np.zeros(np.shape(mu_a_mm))
+        if w > 1e-9:
+            r = r + w * self.table.mean_reflectance_mm2("contact", rho, mu_a_mm, mu_s_reduced_mm, na=True)
+        if w < 1.0 - 1e-9:
+            r_air = self.table.mean_reflectance_mm2("air", rho, mu_a_mm, mu_s_reduced_mm, na=True)
+            r = r + (1.0 - w) * (1.0 - optics.fresnel_normal(n)) * r_air
+        return self.fibre_area_mm2 * r
 
     def specular_fraction(self, gap_mm: float, n: float) -> float:
         """Mirror reflection of the surface that reaches the detector fibre within its NA.
@@ -161,8 +184,8 @@ class ProbeOptics:
         return optics.fresnel_normal(n) * min(hit, 1.0) * accepted
 
     def white_fraction(self) -> float:
-        """Collected fraction from the Spectralon tile in contact."""
-        return self.etendue_mm2 * self.cfg.white_r_mm2
+        """Collected fraction from the Spectralon tile in contact (Lambertian into the face)."""
+        return self.fibre_area_mm2 * (self.cfg.na / self.cfg.face_n) ** 2 * self.cfg.white_r_mm2
 
 
 class ForwardModel:
@@ -206,10 +229,7 @@ class ForwardModel:
         model = self.model_for(state.sample_id)
         gap = state.gap_mm
         mu_a, mu_s = self.coefficients_mm(state, s_pressure)
-        r_mean = optics.farrell_reflectance(self.probe.pair_distances_mm(gap), mu_a, mu_s, model.n).mean(0)
-        rf = optics.fresnel_normal(model.n)
-        transmission = 1.0 - (1.0 - (1.0 - rf) ** 2) * (1.0 - math.exp(-gap / 0.02))
-        collected = transmission * self.probe.etendue_mm2 * r_mean + self.probe.specular_fraction(gap, model.n)
+        collected = self.probe.diffuse_fraction(gap, mu_a, mu_s, model.n) + self.probe.specular_fraction(gap, model.n)
         return collected / self.probe.white_fraction()
 
 
