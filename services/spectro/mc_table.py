@@ -44,9 +44,11 @@ BOUNDARIES = ("contact", "air")
 #: The shipped table.
 DEFAULT_TABLE_PATH = Path(__file__).resolve().parent / "data" / "mc_reflectance.npz"
 
-#: Largest ``rho*`` read from the table (the simulated block is 40 x 40 x 20 transport mean free
-#: paths; photons near its edge are lost); beyond it the diffusion model extrapolates.
-RHO_TRUSTED_STAR = 15.0
+#: Largest ``rho*`` read from the table: further out, with weak absorption, the photons' paths
+#: outgrow the simulated block (40 x 40 x 20 transport mean free paths) and the 200-mfp path gate
+#: and the table falls short; beyond it the diffusion model (within ~10 % of the table at 6–8)
+#: carries the table's value outward.
+RHO_TRUSTED_STAR = 8.0
 
 #: Width (natural-log units of ``rho*``) of the smoothing of the NA share (about 3.5 bins).
 NA_SMOOTH_LOG_RHO = 0.25

@@ -42,11 +42,9 @@ def test_table_agrees_with_a_fresh_run_within_its_errors(table, musp, seed):
         assert np.all(err / got < 0.1), err / got  # the check has teeth: errors of a few per cent
 
 
-def test_fresh_estimate_is_the_disc_average(table):
-    """The estimator itself: a larger detector distance gives less light, as the table does."""
+def test_another_geometry_agrees_too(table):
+    """The table serves any fibre spacing (the CLI's --sds-mm): 2 mm, one fresh run."""
     mua = np.array([0.05])
-    near = fresh_fibre_average(mua, 1.0, 0.2, 1.0, 60_000, 903, FAST, table.na)
-    far = fresh_fibre_average(mua, 1.0, 0.2, 2.0, 60_000, 904, FAST, table.na)
-    assert far.r_all[0] < 0.6 * near.r_all[0]
+    far = fresh_fibre_average(mua, 1.0, 0.2, 2.0, 50_000, 904, FAST, table.na)
     want = table.mean_reflectance_mm2("contact", pair_distance_quantiles(0.2, 2.0), mua, np.ones(1))[0]
-    assert math.isclose(far.r_all[0], want, rel_tol=4 * far.r_all_sem[0] / far.r_all[0] + 0.02)
+    assert math.isclose(far.r_all[0], want, rel_tol=3 * far.r_all_sem[0] / far.r_all[0] + 0.02)

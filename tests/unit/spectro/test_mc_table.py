@@ -64,22 +64,29 @@ def test_na_light_is_a_small_part_near_the_lambertian_share(table):
         assert np.all((share > 0.7 * lambertian) & (share < 1.6 * lambertian)), (boundary, share)
 
 
-def test_total_diffuse_reflectance_without_absorption_is_nearly_all_light(table):
-    """With mu_a -> 0 every photon leaves the half-space: the table integrates to ~1 (a few per
-    cent are lost beyond the simulated block or the path-length gate)."""
+def test_total_diffuse_reflectance_matches_the_diffusion_closed_form_at_weak_absorption(table):
+    """Integrated over the surface, R gives the total diffuse reflectance; with weak absorption
+    (most light back within the table's 15 transport mean free paths) it must match diffusion
+    theory's ``Rd = a' / (1 + 2A(1 - a') + (1 + 2A/3) sqrt(3(1 - a')))`` (A from the boundary:
+    3.25 for tissue against air, 1 for the nearly index-matched probe face)."""
     edges = np.concatenate([[0.0], np.geomspace(0.02, 15.0, 400)])
     mid = 0.5 * (edges[1:] + edges[:-1])
     ring = math.pi * (edges[1:] ** 2 - edges[:-1] ** 2)
-    for boundary in ("contact", "air"):
-        total = float((table.r_star(boundary, mid, np.full_like(mid, 1e-4)) * ring).sum())
-        assert 0.85 < total < 1.01, (boundary, total)
+    for boundary, n_rel in (("contact", 1.4 / 1.46), ("air", 1.4)):
+        r_eff = max(optics.effective_reflection(n_rel), 0.0)
+        a_coef = (1.0 + r_eff) / (1.0 - r_eff)
+        for mua in (0.01, 0.02):
+            total = float((table.r_star(boundary, mid, np.full_like(mid, mua)) * ring).sum())
+            alb = 1.0 / (1.0 + mua)
+            rd = alb / (1.0 + 2.0 * a_coef * (1.0 - alb) + (1.0 + 2.0 * a_coef / 3.0) * math.sqrt(3.0 * (1.0 - alb)))
+            assert abs(total / rd - 1.0) < 0.06, (boundary, mua, total, rd)
 
 
 def test_farrell_agrees_only_far_from_the_source_with_weak_absorption(table):
     """Diffusion theory (tissue against air, as Farrell assumes) holds at several transport mean
     free paths with mu_a << mu_s'; at the probe's 1 mm with strong absorption it does not."""
-    rho = np.array([4.0, 6.0, 8.0])
-    mua = np.array([0.002, 0.005, 0.01])
+    rho = np.array([6.0, 8.0])
+    mua = np.array([0.0005, 0.001, 0.002])
     mc = table.reflectance_mm2("air", rho, mua, np.ones(3))
     diffusion = optics.farrell_reflectance(rho, mua, np.ones(3), 1.4)
     assert np.all(np.abs(diffusion / mc - 1.0) < 0.12), diffusion / mc

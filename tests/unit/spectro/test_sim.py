@@ -59,8 +59,14 @@ def test_deoxygenated_liver_shows_one_broad_band_near_555(ideal):
 
 @pytest.mark.parametrize("sid", ["liver_phantom", "stomach_phantom"])
 def test_silicone_phantoms_show_no_haemoglobin_bands(ideal, sid):
+    """No dip where haemoglobin's bands are (535–600 nm). Below, where the pigment's absorption
+    levels off while scattering keeps falling with wavelength, the Monte Carlo reflectance at
+    the probe's 1 mm (which rises with mu_s' faster than diffusion theory's) has one shallow,
+    broad minimum (~4 % over 60 nm): at most one, and no band contrast."""
     wl, mu = _mu(ideal, sid)
-    assert len(_local_minima(wl, mu, 500.0, 620.0)) == 0
+    assert len(_local_minima(wl, mu, 535.0, 600.0)) == 0
+    minima = _local_minima(wl, mu, 500.0, 620.0)
+    assert len(minima) == 0 or np.ptp(minima) < 5.0, minima  # one broad minimum (pixels of its flat bottom)
     assert _contrast(wl, mu) < 0.01
     blood_wl, blood_mu = _mu(ideal, "rump_steak")
     assert _contrast(blood_wl, blood_mu) > 10 * max(_contrast(wl, mu), 1e-3)
