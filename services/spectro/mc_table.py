@@ -151,13 +151,32 @@ class ReflectanceTable:
         return ((1 - tr) * (1 - tm) * grid[i, j] + tr * (1 - tm) * grid[i + 1, j]
                 + (1 - tr) * tm * grid[i, j + 1] + tr * tm * grid[i + 1, j + 1])
 
+    def _columns(self, grid: np.ndarray, rho_star: np.ndarray, mua_star: np.ndarray) -> np.ndarray:
+        """As :meth:`_bilinear` for ``rho_star`` (K, L) and one ``mua_star`` per column (L,):
+        interpolated along ``mu_a*`` once per column, then along ``rho*`` (the spectra's case)."""
+        lm = np.clip(np.log(np.maximum(mua_star, 1e-300)), self._log_mua[0], self._log_mua[-1])
+        j = np.clip(np.searchsorted(self._log_mua, lm) - 1, 0, len(self._log_mua) - 2)
+        tm = (lm - self._log_mua[j]) / (self._log_mua[j + 1] - self._log_mua[j])
+        g = grid[:, j] * (1.0 - tm) + grid[:, j + 1] * tm                     # (bins, L)
+        lr = np.clip(np.log(np.maximum(rho_star, 1e-12)), self._log_rho[0], self._log_rho[-1])
+        i = np.clip(np.searchsorted(self._log_rho, lr) - 1, 0, len(self._log_rho) - 2)
+        tr = (lr - self._log_rho[i]) / (self._log_rho[i + 1] - self._log_rho[i])
+        flat = g.ravel()
+        idx = i * g.shape[1] + np.arange(g.shape[1])
+        return flat[idx] * (1.0 - tr) + flat[idx + g.shape[1]] * tr
+
     def r_star(self, boundary: str, rho_star: np.ndarray, mua_star: np.ndarray, *, na: bool = False
                ) -> np.ndarray:
         """Scaled reflectance ``R*`` (per unit scaled area) at broadcast ``rho*`` and ``mu_a*``."""
         plane = self._plane(boundary, na)
-        rho_star, mua_star = np.broadcast_arrays(np.asarray(rho_star, dtype=np.float64),
-                                                 np.asarray(mua_star, dtype=np.float64))
-        out = np.exp(self._bilinear(plane.log_r, rho_star, mua_star))
+        rho_star = np.asarray(rho_star, dtype=np.float64)
+        mua_star = np.asarray(mua_star, dtype=np.float64)
+        if rho_star.ndim == 2 and mua_star.shape == (1, rho_star.shape[1]):
+            out = np.exp(self._columns(plane.log_r, rho_star, mua_star[0]))
+            mua_star = np.broadcast_to(mua_star, rho_star.shape)
+        else:
+            rho_star, mua_star = np.broadcast_arrays(rho_star, mua_star)
+            out = np.exp(self._bilinear(plane.log_r, rho_star, mua_star))
         far = rho_star > self.rho_star[self._trusted - 1]
         if np.any(far):
             edge = self.rho_star[self._trusted - 1]

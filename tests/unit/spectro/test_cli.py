@@ -41,3 +41,17 @@ def test_scripted_sessions_are_recorded_and_compared(tmp_path):
     assert "| Lamb Liver |" in md
     summary = json.loads((out / "compare.json").read_text())
     assert summary[0]["n_manual"] == 61 and summary[0]["n_auto"] == len(auto)
+
+
+def test_reflectance_writes_the_table_model_in_contact(tmp_path):
+    out = tmp_path / "r.json"
+    assert main(["spectro", "reflectance", "--mua-mm", "0.5", "--musp-mm", "1.0", "--json", str(out)]) == 0
+    body = json.loads(out.read_text())
+    assert body["core_diameter_mm"] == 0.4 and body["sds_mm"] == 1.0 and body["na"] == 0.22
+    low = tmp_path / "low.json"
+    assert main(["spectro", "reflectance", "--mua-mm", "0.02", "--musp-mm", "1.0", "--core-diameter-mm", "0.4",
+                 "--sds-mm", "1.0", "--json", str(low)]) == 0
+    weak = json.loads(low.read_text())
+    assert 0 < body["fibre_averaged_r_mm2"] < weak["fibre_averaged_r_mm2"]
+    assert 0 < body["collected_fraction"] < weak["collected_fraction"]
+    assert main(["spectro", "reflectance", "--mua-mm", "0", "--musp-mm", "1.0", "--json", str(out)]) == 1

@@ -48,3 +48,17 @@ def test_another_geometry_agrees_too(table):
     far = fresh_fibre_average(mua, 1.0, 0.2, 2.0, 50_000, 904, FAST, table.na)
     want = table.mean_reflectance_mm2("contact", pair_distance_quantiles(0.2, 2.0), mua, np.ones(1))[0]
     assert math.isclose(far.r_all[0], want, rel_tol=3 * far.r_all_sem[0] / far.r_all[0] + 0.02)
+
+
+def test_build_lut_writes_a_table_the_model_reads(tmp_path):
+    """``drs spectro build-lut`` end to end, with few photons (the shipped table used 1.5e6 + 5e5)."""
+    from drs_scan.cli import main
+
+    out = tmp_path / "lut.npz"
+    assert main(["spectro", "build-lut", "--contact-photons", "6000", "--air-photons", "4000", "--batches", "2",
+                 "--out", str(out)]) == 0
+    small = ReflectanceTable.load(out)
+    assert small.meta["boundaries"]["contact"]["photons"] == 6000 and small.meta["boundaries"]["air"]["batches"] == 2
+    rho = pair_distance_quantiles(0.2, 1.0)
+    r = small.mean_reflectance_mm2("contact", rho, np.array([0.02, 0.5]), np.ones(2))
+    assert r[0] > r[1] > 0
