@@ -31,7 +31,7 @@ MUA = [0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0]
 
 def run(photons: int, musps: list[float], seed: int) -> dict:
     from services.spectro import optics
-    from services.spectro.mc_build import boundary_settings, BuildSpec, fresh_fibre_average
+    from services.spectro.mc_build import BuildSpec, boundary_settings, fresh_fibre_average
     from services.spectro.mc_table import ReflectanceTable, pair_distance_quantiles
 
     table = ReflectanceTable.load()

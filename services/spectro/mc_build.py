@@ -244,8 +244,9 @@ def build_table(spec: BuildSpec, out: Path = DEFAULT_TABLE_PATH,
     meta["seconds"] = round(time.perf_counter() - t_all, 1)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, meta=np.array(json.dumps(meta, sort_keys=True)),
-                        **{k: v.astype(np.float32) if "r_" in k else v for k, v in arrays.items()})
+    payload: dict[str, Any] = {k: v.astype(np.float32) if "r_" in k else v for k, v in arrays.items()}
+    payload["meta"] = np.array(json.dumps(meta, sort_keys=True))
+    np.savez_compressed(tmp, **payload)
     tmp.replace(out)
     return meta
 
