@@ -241,25 +241,10 @@ def _smoothed_share(log_rho: np.ndarray, r_all: np.ndarray, r_na: np.ndarray, re
 
 def _farrell_ratio(rho_star: np.ndarray, edge_star: float, mua_star: np.ndarray, n_rel: float) -> np.ndarray:
     """``R_Farrell(rho*) / R_Farrell(edge*)`` in scaled units, elementwise."""
-    r_far = _farrell_pointwise(rho_star, mua_star, n_rel)
-    r_edge = _farrell_pointwise(np.full_like(rho_star, edge_star), mua_star, n_rel)
+    ones = np.ones_like(mua_star)
+    r_far = optics.farrell_pointwise(rho_star, mua_star, ones, n_rel)
+    r_edge = optics.farrell_pointwise(np.full_like(rho_star, edge_star), mua_star, ones, n_rel)
     return r_far / np.maximum(r_edge, _FLOOR)
-
-
-def _farrell_pointwise(rho_star: np.ndarray, mua_star: np.ndarray, n_rel: float) -> np.ndarray:
-    """Farrell's ``R`` at paired ``(rho*, mu_a*)`` with ``mu_s' = 1`` (elementwise, not outer)."""
-    mu_t = mua_star + 1.0
-    z0 = 1.0 / mu_t
-    diff = 1.0 / (3.0 * mu_t)
-    mu_eff = np.sqrt(3.0 * mua_star * mu_t)
-    r_eff = max(optics.effective_reflection(n_rel), 0.0)
-    zb = 2.0 * (1.0 + r_eff) / (1.0 - r_eff) * diff
-    r1 = np.sqrt(z0**2 + rho_star**2)
-    z2 = z0 + 2.0 * zb
-    r2 = np.sqrt(z2**2 + rho_star**2)
-    term1 = z0 * (mu_eff + 1.0 / r1) * np.exp(-mu_eff * r1) / r1**2
-    term2 = z2 * (mu_eff + 1.0 / r2) * np.exp(-mu_eff * r2) / r2**2
-    return (1.0 / mu_t) / (4.0 * np.pi) * (term1 + term2)
 
 
 @functools.lru_cache(maxsize=4)

@@ -10,7 +10,8 @@ Sources (see /work/shared/REFERENCE.md, "Tissue optics"):
   (Jacques 2013, Phys. Med. Biol. 58 R37), haemoglobin extinction from S. Prahl's OMLC compilation;
 - myoglobin uses ``eps_Hb / 4`` per heme (one heme per molecule, haemoglobin has four);
 - reduced scattering ``mu_s' = a (lambda / 500 nm) ** (-b)`` (Jacques 2013);
-- diffuse reflectance of a semi-infinite medium for a pencil beam (Farrell, Patterson & Wilson 1992).
+- diffuse reflectance of a semi-infinite medium for a pencil beam (Farrell, Patterson & Wilson 1992),
+  kept as a check: the sim's reflectance is the Monte Carlo table of :mod:`services.spectro.mc_table`.
 
 Everything in :data:`SAMPLES` that is not one of those formulas or tables is an **assumption**
 (values chosen inside the ranges REFERENCE.md gives, or for the phantoms where it gives none);
@@ -247,12 +248,19 @@ def farrell_reflectance(rho_mm: np.ndarray, mu_a_mm: np.ndarray, mu_s_reduced_mm
     """Spatially resolved diffuse reflectance ``R(rho)`` (mm⁻²), Farrell, Patterson & Wilson 1992.
 
     ``rho_mm`` (K,) source–detector distances; ``mu_a_mm`` and ``mu_s_reduced_mm`` (L,) per
-    wavelength, mm⁻¹. Returns (K, L). Diffusion theory is weak below ~1 mm: the spectral shape
-    is kept physical and the absolute level is fitted elsewhere (REFERENCE.md).
+    wavelength, mm⁻¹. Returns (K, L). Diffusion theory does not hold at the probe's ~1 mm (one
+    transport mean free path): the sim uses the Monte Carlo table (:mod:`.mc_table`); this is
+    kept as a check where it holds (far from the source, ``mu_a << mu_s'``).
     """
-    rho = np.asarray(rho_mm, dtype=np.float64)[:, None]
-    mu_a = np.asarray(mu_a_mm, dtype=np.float64)[None, :]
-    mu_sp = np.asarray(mu_s_reduced_mm, dtype=np.float64)[None, :]
+    return farrell_pointwise(np.asarray(rho_mm, dtype=np.float64)[:, None],
+                             np.asarray(mu_a_mm, dtype=np.float64)[None, :],
+                             np.asarray(mu_s_reduced_mm, dtype=np.float64)[None, :], n)
+
+
+def farrell_pointwise(rho_mm: np.ndarray, mu_a_mm: np.ndarray, mu_s_reduced_mm: np.ndarray,
+                      n: float = 1.4) -> np.ndarray:
+    """Farrell's ``R`` (mm⁻²) at broadcast ``rho``, ``mu_a``, ``mu_s'`` (elementwise)."""
+    rho, mu_a, mu_sp = rho_mm, mu_a_mm, mu_s_reduced_mm
     mu_t = mu_a + mu_sp
     albedo = mu_sp / mu_t
     z0 = 1.0 / mu_t
