@@ -181,3 +181,28 @@ def test_first_read_after_an_integration_change_is_stale():
     stale, fresh = sim.read_counts(), sim.read_counts()
     np.testing.assert_array_equal(stale, at_10ms)
     assert fresh[600] > stale[600] * 1.5
+
+
+def test_probe_refuses_a_table_built_for_another_na():
+    from common.errors import ConfigError
+    from services.spectro.config import ProbeConfig
+    from services.spectro.sim import ProbeOptics
+
+    with pytest.raises(ConfigError, match="NA"):
+        ProbeOptics(ProbeConfig(na=0.39))
+
+
+def test_contact_reads_the_probe_face_table_and_a_gap_the_air_table():
+    """In contact the diffuse light within the NA is the probe-face table's; a gap well beyond
+    the 20 µm film is the air table's with the Fresnel loss of the light going in."""
+    from services.spectro.config import ProbeConfig
+    from services.spectro.sim import ProbeOptics
+
+    probe = ProbeOptics(ProbeConfig())
+    mua, musp = np.array([0.05, 0.5]), np.array([1.0, 1.0])
+    area = math.pi * 0.2**2
+    contact = probe.table.mean_reflectance_mm2("contact", probe.pair_distances_mm(0.0), mua, musp, na=True)
+    assert np.allclose(probe.diffuse_fraction(0.0, mua, musp, 1.4), area * contact)
+    air = probe.table.mean_reflectance_mm2("air", probe.pair_distances_mm(0.5), mua, musp, na=True)
+    rf = optics.fresnel_normal(1.4)
+    assert np.allclose(probe.diffuse_fraction(0.5, mua, musp, 1.4), area * (1 - rf) * air, rtol=1e-9)
