@@ -196,10 +196,17 @@ class ForwardModel:
         self.wavelength_nm = wavelength_nm
         self.probe = ProbeOptics(cfg.probe)
         self._fields: dict[str, optics.SampleFields] = {}
-        self.models: dict[str, optics.TissueModel] = dict(optics.SAMPLES)
+        self.models: dict[str, optics.TissueModel] = {}
+        for sample_id, model in optics.SAMPLES.items():
+            self.set_model(sample_id, model)
 
     def set_model(self, sample_id: str, model: optics.TissueModel) -> None:
-        """Replace the tissue model of ``sample_id`` (e.g. another StO2 for a study)."""
+        """Replace the tissue model of ``sample_id`` (e.g. another StO2 for a study); its
+        refractive index must be the reflectance table's."""
+        n_table = float(self.probe.table.meta["n_tissue"])
+        if abs(model.n - n_table) > 1e-9:
+            raise ConfigError(f"tissue model {model.name!r} has n {model.n}, the reflectance table was built for "
+                              f"{n_table}: rebuild it (drs spectro build-lut) for that index")
         self.models[sample_id] = model
         self._fields.pop(sample_id, None)
 

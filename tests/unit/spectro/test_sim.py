@@ -206,3 +206,10 @@ def test_contact_reads_the_probe_face_table_and_a_gap_the_air_table():
     air = probe.table.mean_reflectance_mm2("air", probe.pair_distances_mm(0.5), mua, musp, na=True)
     rf = optics.fresnel_normal(1.4)
     assert np.allclose(probe.diffuse_fraction(0.5, mua, musp, 1.4), area * (1 - rf) * air, rtol=1e-9)
+
+
+def test_a_tissue_of_another_index_than_the_table_is_refused(ideal):
+    from common.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="rebuild"):
+        ideal.sim.model.set_model("glass_like", replace(optics.SAMPLES["lamb_liver"], n=1.5))
