@@ -59,8 +59,14 @@ def test_deoxygenated_liver_shows_one_broad_band_near_555(ideal):
 
 @pytest.mark.parametrize("sid", ["liver_phantom", "stomach_phantom"])
 def test_silicone_phantoms_show_no_haemoglobin_bands(ideal, sid):
+    """No dip where haemoglobin's bands are (535–600 nm). Below, where the pigment's absorption
+    levels off while scattering keeps falling with wavelength, the Monte Carlo reflectance at
+    the probe's 1 mm (which rises with mu_s' faster than diffusion theory's) has one shallow,
+    broad minimum (~4 % over 60 nm): at most one, and no band contrast."""
     wl, mu = _mu(ideal, sid)
-    assert len(_local_minima(wl, mu, 500.0, 620.0)) == 0
+    assert len(_local_minima(wl, mu, 535.0, 600.0)) == 0
+    minima = _local_minima(wl, mu, 500.0, 620.0)
+    assert len(minima) == 0 or np.ptp(minima) < 5.0, minima  # one broad minimum (pixels of its flat bottom)
     assert _contrast(wl, mu) < 0.01
     blood_wl, blood_mu = _mu(ideal, "rump_steak")
     assert _contrast(blood_wl, blood_mu) > 10 * max(_contrast(wl, mu), 1e-3)
@@ -175,3 +181,35 @@ def test_first_read_after_an_integration_change_is_stale():
     stale, fresh = sim.read_counts(), sim.read_counts()
     np.testing.assert_array_equal(stale, at_10ms)
     assert fresh[600] > stale[600] * 1.5
+
+
+def test_probe_refuses_a_table_built_for_another_na():
+    from common.errors import ConfigError
+    from services.spectro.config import ProbeConfig
+    from services.spectro.sim import ProbeOptics
+
+    with pytest.raises(ConfigError, match="NA"):
+        ProbeOptics(ProbeConfig(na=0.39))
+
+
+def test_contact_reads_the_probe_face_table_and_a_gap_the_air_table():
+    """In contact the diffuse light within the NA is the probe-face table's; a gap well beyond
+    the 20 µm film is the air table's with the Fresnel loss of the light going in."""
+    from services.spectro.config import ProbeConfig
+    from services.spectro.sim import ProbeOptics
+
+    probe = ProbeOptics(ProbeConfig())
+    mua, musp = np.array([0.05, 0.5]), np.array([1.0, 1.0])
+    area = math.pi * 0.2**2
+    contact = probe.table.mean_reflectance_mm2("contact", probe.pair_distances_mm(0.0), mua, musp, na=True)
+    assert np.allclose(probe.diffuse_fraction(0.0, mua, musp, 1.4), area * contact)
+    air = probe.table.mean_reflectance_mm2("air", probe.pair_distances_mm(0.5), mua, musp, na=True)
+    rf = optics.fresnel_normal(1.4)
+    assert np.allclose(probe.diffuse_fraction(0.5, mua, musp, 1.4), area * (1 - rf) * air, rtol=1e-9)
+
+
+def test_a_tissue_of_another_index_than_the_table_is_refused(ideal):
+    from common.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="rebuild"):
+        ideal.sim.model.set_model("glass_like", replace(optics.SAMPLES["lamb_liver"], n=1.5))
