@@ -39,6 +39,20 @@ class RobotMode:
     HANDHELD = "handheld"  # probe moved by the hand-held operator model
     PROTECTIVE_STOP = "protective_stop"  # force/workspace limit hit: retracting, then holding
     ESTOP = "estop"  # latched emergency stop
+    ARM_FAULT = "arm_fault"  # the arm's own interface faulted (an ArmFault in faults): holding, reset needed
+
+
+class ArmFault:
+    """Faults of the real arm's interface (KUKA FRI), listed in :attr:`RobotState.faults` with
+    ``mode == RobotMode.ARM_FAULT``. Each one latches: robot_io stops commanding in the FRI cycle
+    it is seen and holds until an explicit reset (the ``clear`` command) while the session is
+    back in COMMANDING_ACTIVE with connection quality GOOD or EXCELLENT."""
+
+    SESSION = "fri_session"  # the FRI session left COMMANDING_ACTIVE
+    QUALITY = "fri_quality"  # connection quality below GOOD
+    MISSED_CYCLE = "fri_missed_cycle"  # an FRI cycle was missed (controller clock jumped > tolerance)
+    CONTROLLER = "fri_controller_error"  # the controller or bridge failed (step failed, safety stop, error)
+    ALL = (SESSION, QUALITY, MISSED_CYCLE, CONTROLLER)
 
 
 @dataclass
@@ -48,7 +62,7 @@ class RobotState:
     ``tip_*`` is the DRS probe tip in the world frame. ``ext_force_n`` is the measured external
     force along +z on the tip (torque sensors on the real arm, contact solver in the twin), an
     ordinary sensor reading. ``faults`` lists active safety conditions (e.g. ``"watchdog"``,
-    ``"force_limit"``, ``"workspace"``, ``"no_servo_liveliness"``, ``"singularity"``).
+    ``"force_limit"``, ``"workspace"``, ``"no_servo_liveliness"``, ``"singularity"``, or an :class:`ArmFault` of the real arm).
     """
 
     SCHEMA: ClassVar[str] = "drs.RobotState"

@@ -2,7 +2,7 @@
 # Mirrors the defaults of services/robot_io/config.py (a unit test checks it); override with
 # `--set a.b=value` (e.g. --set backend=kinematic --set real_time_factor=0.5).
 
-backend: sim               # sim (MuJoCo twin) | kinematic (no physics, no cameras) | iiwa (real arm, FRI)
+backend: sim               # sim (MuJoCo twin) | kinematic (no physics, no cameras) | iiwa (real arm, FRI) | iiwa-twin
 real_time_factor: 1.0      # robot time per wall time; 0 = as fast as possible (iiwa: the arm's clock paces)
 state_hz: 200.0            # RobotState rate, robot time (>= 100)
 truth_hz: 30.0             # SimTruth rate, robot time (sim only)
@@ -78,11 +78,15 @@ kinematic:                 # backend "kinematic"
   surface_stiffness_n_m: 1000.0
   velocity_time_constant_s: 0.0
   home_q_rad: [0.0, 0.7853981633974483, 0.0, -1.5707963267948966, 0.0, 0.7853981633974483, 0.0]
-iiwa:                      # backend "iiwa" (needs the pyfri bridge on the robot host)
+iiwa:                      # backend "iiwa" (needs the pyfri bridge on the robot host; docs/hardware.md)
   hostname: ''
   port: 30200
   probe_length_m: 0.12
-  max_step_rad: 0.002
+  max_step_rad: 0.002      # largest joint-position step sent in one FRI cycle
+  bridge_modules: [pyfri, pyFRI, pyFRIClient]   # FRI bindings tried in order
+  send_period_ms: 5.0      # FRI send period of the Sunrise app (5-10 ms); the controller must match
+  joint_limit_margin_rad: 0.035   # commands stay this far inside the controller's joint limits
+  missed_cycle_tolerance: 0.5     # a clock step > (1 + this) periods is a missed cycle (fault)
 sim: {}                    # keyword arguments of the MuJoCo twin
 seed: 0
 threads: 2

@@ -43,10 +43,12 @@ sim:
     white_r_mm2: 0.06                 # Spectralon level at the probe (assumption, fitted)
 
 seabreeze:
-  backend: cseabreeze        # or pyseabreeze
+  backend: cseabreeze        # or pyseabreeze (pure Python over pyusb/libusb)
   serial: ''                 # empty: first available device
   correct_dark_counts: false
   correct_nonlinearity: false
+  lamp_on_open: true         # devices with a strobe_lamp feature: lamp on at open
+  strobe_period_us: 0        # continuous strobe period on the lamp-enable line; 0 = off
 
 processing:
   band_min_nm: 468.0

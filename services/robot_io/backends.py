@@ -5,7 +5,9 @@
   model with a flat spring "tissue" plane (no physics, no cameras); fast and dependency-free,
   for tests and for trying the safety layer without MuJoCo;
 - ``iiwa``: the real KUKA LBR iiwa 14 through the FRI bridge (:mod:`services.robot_io.iiwa`,
-  imported lazily; a clear :class:`BackendUnavailableError` if the bridge is not installed).
+  imported lazily; a clear :class:`BackendUnavailableError` if the bridge is not installed);
+- ``iiwa-twin``: the same FRI backend code against a stand-in of the FRI client API whose robot
+  is the MuJoCo twin (:mod:`services.robot_io.sim.fri_standin`; simulation, for tests and demos).
 """
 
 from __future__ import annotations
@@ -146,7 +148,8 @@ def make_backend(cfg: Any) -> tuple[Arm, bool]:
         try:
             sim = importlib.import_module("services.robot_io.sim")
         except ImportError as exc:
-            raise BackendUnavailableError(f"sim backend: cannot import services.robot_io.sim ({exc})") from exc
+            raise BackendUnavailableError(f"sim backend: cannot import services.robot_io.sim ({exc}); "
+                                          "pip install 'drs-scan[sim]'") from exc
         factory = getattr(sim, "make_twin", None) or getattr(sim, "MujocoTwin", None)
         if factory is None:
             raise BackendUnavailableError("sim backend: services.robot_io.sim has no MujocoTwin")
@@ -155,4 +158,11 @@ def make_backend(cfg: Any) -> tuple[Arm, bool]:
         from .iiwa import IiwaFriArm
 
         return IiwaFriArm(cfg.iiwa), False
-    raise ConfigError(f"backend: unknown backend {cfg.backend!r} (sim, kinematic or iiwa)")
+    if cfg.backend == "iiwa-twin":
+        try:
+            standin = importlib.import_module("services.robot_io.sim.fri_standin")
+        except ImportError as exc:
+            raise BackendUnavailableError(f"iiwa-twin backend needs the MuJoCo twin ({exc}): "
+                                          "pip install 'drs-scan[sim]'") from exc
+        return standin.make_fri_twin(cfg.iiwa, cfg.sim), True
+    raise ConfigError(f"backend: unknown backend {cfg.backend!r} (sim, kinematic, iiwa or iiwa-twin)")

@@ -33,7 +33,8 @@ class RobotIoConfig:
     """robot_io: backend, loop timing, publication rates, controller, safety, hand-held model."""
 
     backend: str = "sim"
-    """``sim`` (MuJoCo twin), ``kinematic`` (no physics, no cameras) or ``iiwa`` (real arm, FRI)."""
+    """``sim`` (MuJoCo twin), ``kinematic`` (no physics, no cameras), ``iiwa`` (real arm, FRI) or
+    ``iiwa-twin`` (the FRI backend on a stand-in of the FRI client API driving the twin)."""
     real_time_factor: float = 1.0
     """Robot time per wall time the loop is paced to; 0 = as fast as possible."""
     state_hz: float = 200.0

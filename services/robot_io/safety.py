@@ -23,6 +23,9 @@ Rules (all on the robot clock, ``now_ns`` = the arm's time):
   the retract finished.
 - **e-stop**: latched by :class:`~common.schemas.EStop` ``engage=True``; only an explicit release
   (``engage=False``) clears it. While engaged the arm stops at once (hard stop).
+- **arm faults**: the backend's own latched faults (:class:`~common.schemas.ArmFault`, the FRI
+  guard of the iiwa backend) hold the arm (hard stop, mode ``arm_fault``) and refuse twists until
+  the backend's explicit reset; any change drops the command (motion needs a new sequence).
 - **servo liveliness**: servo commands move the arm only while servo's liveliness token is alive
   (``require_servo_liveliness``; off for tests and data generation).
 - **no resume by itself**: after an e-stop release, a protective-stop clear, or a change of servo
@@ -132,6 +135,7 @@ class SafetyLayer:
         self.owner = SERVO
         self.estop_reason = ""
         self.estop = False
+        self.arm_faults: list[str] = []
         self.pstop: _ProtectiveStop | None = None
         self.servo_alive = not cfg.require_servo_liveliness
         self._cmd: _Command | None = None
@@ -205,6 +209,8 @@ class SafetyLayer:
     def _blocked_reason(self, source: str, new_seq: bool) -> str | None:
         if self.estop:
             return "estop"
+        if self.arm_faults:
+            return "arm_fault"
         if source != self.owner:
             return "not_owner"
         if source == SERVO and self.cfg.require_servo_liveliness and not self.servo_alive:
@@ -252,6 +258,19 @@ class SafetyLayer:
         self.pstop = None
         self._drop_command()
         return was
+
+    def set_arm_faults(self, faults: list[str]) -> None:
+        """Feed the arm backend's faults (latched there, cleared only by its explicit reset).
+        While any is present the arm is held; a change drops the command, so motion after the
+        reset needs a new command sequence."""
+        if faults == self.arm_faults:
+            return
+        if faults:
+            log.warning("arm fault(s) %s: holding the arm", faults)
+        else:
+            log.info("arm faults cleared")
+        self.arm_faults = list(faults)
+        self._drop_command()
 
     def set_servo_alive(self, alive: bool) -> None:
         """Feed servo's liveliness; any change drops the current servo command."""
@@ -326,6 +345,8 @@ class SafetyLayer:
         tip = np.asarray(tip_pos_m, dtype=float)
         if self.estop:
             return SafetyOutput(np.zeros(3), RobotMode.ESTOP, self._faults(), hard_stop=True)
+        if self.arm_faults:
+            return SafetyOutput(np.zeros(3), RobotMode.ARM_FAULT, self._faults(), hard_stop=True)
         self._check_force(tip, ext_force_n)
         if self.pstop is not None:
             vel = self._clip_workspace(tip, self._retract_velocity(tip))
@@ -340,6 +361,7 @@ class SafetyLayer:
         out = []
         if self.estop:
             out.append("estop")
+        out.extend(self.arm_faults)
         if self.pstop is not None:
             out.append("force_limit")
         if self._watchdog_tripped:

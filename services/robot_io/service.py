@@ -407,8 +407,19 @@ class RobotIoService:
         return [_point({"path point": q}, "path point") for q in path]
 
     def _cmd_clear(self, args: dict[str, Any]) -> dict[str, Any]:
-        """clear {}: explicitly clear a latched protective stop (not the e-stop)."""
-        return {"was_latched": self.safety.clear_protective_stop(), "estop": self.safety.estop}
+        """clear {}: the explicit reset of a latched protective stop and of the arm's latched faults
+        (FRI: refused while the session is not commanding with a good connection); not the e-stop."""
+        clear_arm = getattr(self.arm, "clear_faults", None)
+        arm_cleared = clear_arm() if clear_arm is not None else []
+        if arm_cleared:
+            self.safety.set_arm_faults(self._arm_faults())
+        return {"was_latched": self.safety.clear_protective_stop(), "estop": self.safety.estop,
+                "arm_faults_cleared": arm_cleared}
+
+    def _arm_faults(self) -> list[str]:
+        """The backend's own faults (empty for a backend without any)."""
+        fn = getattr(self.arm, "faults", None)
+        return list(fn()) if fn is not None else []
 
     def _cmd_status(self, args: dict[str, Any]) -> dict[str, Any]:
         """status {}: a snapshot of mode, faults, counters and the hand-held run."""
@@ -429,6 +440,7 @@ class RobotIoService:
             "missed_messages": dict(self.decode_errors.missed), "handheld": hh, "seed": self.seed,
             "steps": self.steps, "real_time_factor": self.achieved_rtf,
             "condition_number": self.last_resolution.condition,
+            "arm_fault": getattr(self.arm, "fault_detail", lambda: "")(),
         }
 
     # ------------------------------------------------------------ hand-held
@@ -460,8 +472,8 @@ class RobotIoService:
 
     # ------------------------------------------------------------ outputs
 
-    def _publish(self, now_ns: int, out: SafetyOutput, res: Resolution) -> None:
-        if self._state_rate.due(now_ns):
+    def _publish(self, now_ns: int, out: SafetyOutput, res: Resolution, state_now: bool = False) -> None:
+        if self._state_rate.due(now_ns) or state_now:  # an arm fault goes out at once
             self._publish_state(now_ns, out, res)
         for stream in self._cameras:
             for img in stream.poll(now_ns):
@@ -521,12 +533,15 @@ class RobotIoService:
         now = self.arm.time_ns()
         if self.cfg.safety.require_servo_liveliness:
             self.safety.set_servo_alive(self._servo_watch.alive())
+        arm_faults = self._arm_faults()
+        faults_changed = arm_faults != self.safety.arm_faults
+        self.safety.set_arm_faults(arm_faults)
         tip = self.arm.tip_pose()[0]
         self._drive_handheld(now, tip)
         out = self.safety.command(now, tip, float(self.arm.external_force_n()))
         self.last_output = out
         self.arm.command_joint_velocity(self._joint_command(out))
-        self._publish(now, out, self.last_resolution)
+        self._publish(now, out, self.last_resolution, state_now=faults_changed)
         self.arm.step()
         self.steps += 1
 

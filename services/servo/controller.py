@@ -165,6 +165,8 @@ class ServoController:
                            retract=False)
             elif rs.mode == RobotMode.HANDHELD:
                 self.abort("robot switched to hand-held mode", retract=False)
+            elif rs.mode == RobotMode.ARM_FAULT:
+                self.abort(f"robot arm fault ({', '.join(rs.faults) or 'no faults listed'})", retract=False)
 
     def observe_features(self, f: Features) -> None:
         """Features from perception; only valid ones (both tip and light) are used for control.
@@ -286,6 +288,8 @@ class ServoController:
             return "robot in protective stop"
         if rs.mode == RobotMode.HANDHELD:
             return "robot in hand-held mode"
+        if rs.mode == RobotMode.ARM_FAULT:
+            return "robot arm fault (reset it with clear first)"
         return None
 
     def _input_age_s(self) -> tuple[float, str]:

@@ -81,9 +81,15 @@ class SeabreezeConfig:
     """
 
     backend: Literal["cseabreeze", "pyseabreeze"] = "cseabreeze"
+    """python-seabreeze backend: ``cseabreeze`` (compiled) or ``pyseabreeze`` (pure Python over pyusb)."""
     serial: str = ""
     correct_dark_counts: bool = False
     correct_nonlinearity: bool = False
+    lamp_on_open: bool = True
+    """Switch the lamp on when the device opens (devices with a ``strobe_lamp`` feature only)."""
+    strobe_period_us: int = 0
+    """Continuous strobe period (µs) on the lamp-enable line for a pulsed source; 0 = leave it off.
+    Refused on a device without the ``continuous_strobe`` feature."""
 
 
 @dataclass

@@ -4,6 +4,13 @@ python-seabreeze is imported lazily, only when this backend is built: ``seabreez
 first, then ``seabreeze.spectrometers`` (the order the library requires). Tests pass the
 ``seatease`` emulator's ``spectrometers`` module (same API) or a fake in its place.
 
+Backends: ``cseabreeze`` (compiled, the default) or ``pyseabreeze`` (pure Python over pyusb and
+libusb; ``pip install 'drs-scan[seabreeze]'`` brings both). The lamp is switched on at open on a
+device with a ``strobe_lamp`` feature (``lamp_on_open``), and its ``continuous_strobe`` runs at
+``strobe_period_us`` when configured. After an integration-time change the first exposure(s)
+still carry the old setting (the device's stale first spectrum): the service discards
+``discard_after_change`` reads (:class:`services.spectro.service.SpectroService`).
+
 Dark reference: the lamp is switched off through the device's ``strobe_lamp`` feature or closed
 with its ``shutter`` where it has one; otherwise the operator must switch the halogen source off
 (the reply says so). White reference: the operator holds the probe on the Spectralon tile.
@@ -68,12 +75,37 @@ class SeabreezeSpectrometer:
         self.set_integration_time_us(int(lo) if integration_time_us is None else integration_time_us)
         self._lamp = self._feature("strobe_lamp")
         self._shutter = self._feature("shutter")
+        self._strobe = self._feature("continuous_strobe")
+        self._set_up_light()
         log.info("opened %s (%d pixels, %.1f-%.1f nm)", self._info.device_id, self._info.pixels,
                  wavelengths[0], wavelengths[-1])
 
     def _feature(self, name: str) -> Any | None:
         feats = self._spec.features.get(name) or []
         return feats[0] if feats else None
+
+    def _set_up_light(self) -> None:
+        """Lamp on (``lamp_on_open``, strobe_lamp devices) and the continuous strobe, if configured."""
+        period = int(self.cfg.strobe_period_us)
+        if period > 0 and self._strobe is None:
+            raise ConfigError(f"seabreeze.strobe_period_us={period} but {self._info.device_id} has no "
+                              "continuous_strobe feature (set it to 0)")
+        try:
+            if self._lamp is not None and self.cfg.lamp_on_open:
+                self._lamp.enable_lamp(True)
+            if period > 0:
+                self._strobe.set_period_micros(period)
+                self._strobe.set_enable(True)
+        except Exception as exc:  # seabreeze raises its own SeaBreezeError
+            raise SpectrometerError(f"cannot set up the lamp/strobe of {self._info.device_id}: {exc}") from exc
+
+    @property
+    def light_control(self) -> str:
+        """How this device switches the light for a dark reference: ``strobe_lamp``, ``shutter``
+        or ``operator`` (it cannot: the operator switches the halogen source off)."""
+        if self._lamp is not None:
+            return "strobe_lamp"
+        return "shutter" if self._shutter is not None else "operator"
 
     @property
     def info(self) -> DeviceInfo:

@@ -159,3 +159,82 @@ def test_seabreeze_is_not_imported_unless_the_backend_is_used():
             "print('seabreeze' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "False"
+
+
+class _FakeStrobe:
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, int | bool]] = []
+
+    def set_period_micros(self, period_micros: int) -> None:
+        self.calls.append(("period", period_micros))
+
+    def set_enable(self, strobe_enable: bool) -> None:
+        self.calls.append(("enable", strobe_enable))
+
+
+def _fake_module(strobe: _FakeStrobe | None) -> types.SimpleNamespace:
+    class Spec(_FakeSpec):
+        lamp = _FakeLamp()
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.features = {"strobe_lamp": [self.lamp], "continuous_strobe": [strobe] if strobe else []}
+
+    return types.SimpleNamespace(Spectrometer=Spec)
+
+
+def test_lamp_is_switched_on_at_open_and_the_strobe_runs_where_the_device_has_it():
+    strobe = _FakeStrobe()
+    spec = SeabreezeSpectrometer(SeabreezeConfig(strobe_period_us=50_000), spectrometers=_fake_module(strobe))
+    assert spec._spec.lamp.calls == [True] and spec.light_control == "strobe_lamp"
+    assert strobe.calls == [("period", 50_000), ("enable", True)]
+    off = SeabreezeSpectrometer(SeabreezeConfig(lamp_on_open=False), spectrometers=_fake_module(None))
+    assert off._spec.lamp.calls == []
+    with pytest.raises(ConfigError, match="continuous_strobe"):
+        SeabreezeSpectrometer(SeabreezeConfig(strobe_period_us=50_000), spectrometers=_fake_module(None))
+
+
+def test_emulator_without_light_control_says_the_operator_switches_it(emulated):
+    assert emulated.light_control == "operator"
+
+
+def test_stale_first_spectra_are_discarded_after_an_integration_change_on_the_emulator(spectro_cfg):
+    spec = SeabreezeSpectrometer(spectrometers=seatease_spectrometers, integration_time_us=3000)
+    reads: list[int] = []
+    real_read = spec.read_counts
+
+    def counting_read() -> np.ndarray:
+        reads.append(spec.integration_time_us())
+        return real_read()
+
+    spec.read_counts = counting_read  # type: ignore[method-assign]
+    cfg = replace(spectro_cfg, backend="seabreeze", integration_time_us=3000, discard_after_change=2)
+    svc = bootstrap(cfg, bus=FakeBus(), spectrometer=spec)
+    try:
+        before = svc.counters.discarded_stale
+        reply = svc._cmd_integration({"integration_time_us": 6000})
+        assert reply.ok and reply.data["integration_time_us"] == 6000
+        assert svc.counters.discarded_stale - before == 2  # the two exposures after the change are dropped
+        assert reads[-2:] == [6000, 6000] and spec._spec.integration_time_micros_limits[0] <= 6000
+        again = svc._cmd_integration({"integration_time_us": 6000})  # no change: nothing discarded
+        assert again.ok and svc.counters.discarded_stale - before == 2
+    finally:
+        svc.close()
+
+
+def test_pyseabreeze_backend_runs_the_real_library_over_pyusb():
+    """``seabreeze.use('pyseabreeze')``: device discovery through pyusb/libusb (no device here),
+    and opening then fails with a SpectrometerError, not an import or USB-backend error."""
+    pytest.importorskip("usb.core")
+    code = ("from services.spectro.seabreeze_backend import import_spectrometers, SeabreezeSpectrometer;"
+            "from services.spectro.config import SeabreezeConfig;"
+            "from services.spectro.device import SpectrometerError;"
+            "mod = import_spectrometers('pyseabreeze');"
+            "from seabreeze.backends import get_backend; print('backend', get_backend().__name__);"
+            "print('devices', len(mod.list_devices()));"
+            "\ntry:\n SeabreezeSpectrometer(SeabreezeConfig(backend='pyseabreeze'))\n"
+            "except SpectrometerError as exc:\n print('error', exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "backend seabreeze.pyseabreeze" in out.stdout
+    assert "devices 0" in out.stdout and "error cannot open spectrometer" in out.stdout
