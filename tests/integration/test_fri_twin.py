@@ -23,7 +23,7 @@ import pytest
 from common.bus import BusConfig, ZenohBus
 from common.codec import decode
 from common.keys import Keys
-from common.schemas import ArmFault, RobotMode, RobotState, Twist
+from common.schemas import ArmFault, RobotMode, RobotState, ServoStatus, Stage, Twist
 from drs_scan.client import ClientError, SystemClient
 from drs_scan.oracle import OracleConfig
 from drs_scan.oracle import bootstrap as oracle_bootstrap
@@ -108,10 +108,27 @@ def test_a_line_through_the_fri_backend_matches_the_twin_backend():
           f"{1000 * np.linalg.norm(end_fri - end_twin):.2f} mm apart")
 
 
-def scanning(robot: Any) -> bool:
-    """True once the probe is in contact and moving along the line (mid-scan)."""
-    truth = robot.truth()
-    return bool(truth.in_contact) and float(np.linalg.norm(robot.tip_velocity()[:2])) > 0.003
+def drop_mid_scan(client: SystemClient, ctl: Any, change: dict[str, Any], stop: threading.Event) -> threading.Thread:
+    """Watch servo's status; 0.5 s of robot time into its scan stage, apply ``change`` to the
+    stand-in controller (from its next cycle)."""
+
+    def watch() -> None:
+        inbox = client.bus.subscribe(client.keys.servo_status, capacity=1000)
+        scan_since: int | None = None
+        while not stop.is_set():
+            item = inbox.recv(timeout_s=0.2)
+            if item is None:
+                continue
+            st = decode(item.payload, ServoStatus)
+            if st.stage == Stage.SCAN:
+                scan_since = st.stamp_ns if scan_since is None else scan_since
+                if st.stamp_ns - scan_since >= 500_000_000:
+                    ctl.schedule(**change)
+                    return
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
 
 
 @pytest.mark.parametrize("drop", ["quality", "session"])
@@ -125,14 +142,22 @@ def test_a_drop_mid_scan_stops_the_arm_within_a_cycle_and_needs_a_reset(drop: st
                else {"session": ESessionState.COMMANDING_ACTIVE})
     with closed_loop("iiwa-twin") as (client, robot, arm):
         ctl = arm.controller
-        ctl.schedule(when=scanning, **change)
+        stop = threading.Event()
+        watcher = drop_mid_scan(client, ctl, change, stop)
         states = client.bus.subscribe(client.keys.robot_state, capacity=100_000)
         h_star = ServoConfig().mixer.tuning_for(SAMPLE).h_star_mm
-        (rec,) = run_trials(client, SAMPLE, TRIAL, h_star_mm=h_star)
+        try:
+            (rec,) = run_trials(client, SAMPLE, TRIAL, h_star_mm=h_star)
+        finally:
+            stop.set()
+            watcher.join(5.0)
         assert rec.final_stage == "aborted" and "arm fault" in rec.servo_reason, rec.servo_reason
+        later = arm.time_ns() + 300_000_000
+        wait_for(lambda: arm.time_ns() >= later, 30.0, what="0.3 s more robot time")
         log = list(ctl.log)
-        i = next(k for k, r in enumerate(log) if (r.quality, r.session) != (EConnectionQuality.EXCELLENT,
-                                                                            ESessionState.COMMANDING_ACTIVE))
+        key, value = next(iter(change.items()))
+        started = next(k for k, r in enumerate(log) if r.session == ESessionState.COMMANDING_ACTIVE)
+        i = next(k for k in range(started, len(log)) if getattr(log[k], key) == value)
         drop_ns, period_ns = log[i].stamp_ns, int(ctl.sample_time_s * 1e9)
         # moving just before the drop; from the drop cycle on no new position is sent
         assert np.linalg.norm(log[i - 1].tip_pos_m - log[i - 20].tip_pos_m) > 1e-4
@@ -143,6 +168,9 @@ def test_a_drop_mid_scan_stops_the_arm_within_a_cycle_and_needs_a_reset(drop: st
         assert len(window) >= 29
         travel = max(float(np.linalg.norm(r.tip_pos_m - window[0].tip_pos_m)) for r in window)
         assert travel < 1e-6, travel
+        moved = [r.stamp_ns for r, prev in zip(log[i:], log[i - 1:]) if np.linalg.norm(r.tip_pos_m - prev.tip_pos_m) > 1e-9]
+        print(f"{drop}: drop at {drop_ns / 1e9:.3f} s, last tip motion {(max(moved, default=drop_ns) - drop_ns) / 1e6:.0f} ms "
+              f"after it, travel over the next 150 ms {travel * 1e6:.3f} um")
         # the fault is on drs/robot/state
         seen = [decode(s.payload, RobotState) for s in states.drain()]
         faulted = [s for s in seen if fault in s.faults]
