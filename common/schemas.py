@@ -62,7 +62,8 @@ class RobotState:
     ``tip_*`` is the DRS probe tip in the world frame. ``ext_force_n`` is the measured external
     force along +z on the tip (torque sensors on the real arm, contact solver in the twin), an
     ordinary sensor reading. ``faults`` lists active safety conditions (e.g. ``"watchdog"``,
-    ``"force_limit"``, ``"workspace"``, ``"no_servo_liveliness"``, ``"singularity"``, or an :class:`ArmFault` of the real arm).
+    ``"force_limit"``, ``"workspace"``, ``"no_servo_liveliness"``, ``"singularity"``, or an
+    :class:`ArmFault` of the real arm).
     """
 
     SCHEMA: ClassVar[str] = "drs.RobotState"

@@ -53,13 +53,17 @@ class DemoConfig:
     scripted: bool = False
     keep_up: bool = False
     timeout_s: float = 900.0
+    backend: str = "sim"  # robot_io backend: sim, or iiwa-twin (the FRI backend on the twin-backed stand-in)
+    free_ports: bool = False  # launch on free loopback ports instead of deploy/launch.yaml's
 
 
 def _launch_config(cfg: DemoConfig, services: list[str], extra: dict[str, str]) -> launch.LaunchConfig:
     base = launch.load_launch_config()
     base.run_dir = str(Path(cfg.out_dir) / "run")
     base.services = services
-    base.extra_args = extra
+    base.extra_args = {**extra, "robot_io": f"--set backend={cfg.backend} {extra.get('robot_io', '')}".strip()}
+    if cfg.free_ports:
+        base.ports = launch.free_ports()
     return base
 
 

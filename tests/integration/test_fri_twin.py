@@ -168,9 +168,11 @@ def test_a_drop_mid_scan_stops_the_arm_within_a_cycle_and_needs_a_reset(drop: st
         assert len(window) >= 29
         travel = max(float(np.linalg.norm(r.tip_pos_m - window[0].tip_pos_m)) for r in window)
         assert travel < 1e-6, travel
-        moved = [r.stamp_ns for r, prev in zip(log[i:], log[i - 1:]) if np.linalg.norm(r.tip_pos_m - prev.tip_pos_m) > 1e-9]
-        print(f"{drop}: drop at {drop_ns / 1e9:.3f} s, last tip motion {(max(moved, default=drop_ns) - drop_ns) / 1e6:.0f} ms "
-              f"after it, travel over the next 150 ms {travel * 1e6:.3f} um")
+        moved = [r.stamp_ns for r, prev in zip(log[i:], log[i - 1:-1], strict=True)
+                 if np.linalg.norm(r.tip_pos_m - prev.tip_pos_m) > 1e-9]
+        last_ms = (max(moved, default=drop_ns) - drop_ns) / 1e6
+        print(f"{drop}: drop at {drop_ns / 1e9:.3f} s, last tip motion {last_ms:.0f} ms after it, "
+              f"travel over the next 150 ms {travel * 1e6:.3f} um")
         # the fault is on drs/robot/state
         seen = [decode(s.payload, RobotState) for s in states.drain()]
         faulted = [s for s in seen if fault in s.faults]

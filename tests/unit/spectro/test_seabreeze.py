@@ -108,14 +108,16 @@ class _FakeSpec:
         pass
 
 
-def test_lamp_is_switched_off_for_dark_and_on_again():
+def test_lamp_is_switched_off_for_dark_and_on_again(monkeypatch):
+    monkeypatch.setattr(_FakeSpec, "lamp", _FakeLamp())  # a lamp of this test's own
     spec = SeabreezeSpectrometer(spectrometers=types.SimpleNamespace(Spectrometer=_FakeSpec),
                                  integration_time_us=20000)
     assert spec.info.electric_dark_pixels == (6, 7, 8) and spec._spec.set_us == [20000]
+    assert _FakeSpec.lamp.calls == [True]  # switched on at open (lamp_on_open)
     with spec.reference_conditions("dark") as note:
         assert "lamp switched off" in note
-        assert _FakeSpec.lamp.calls == [False]
-    assert _FakeSpec.lamp.calls == [False, True]
+        assert _FakeSpec.lamp.calls == [True, False]
+    assert _FakeSpec.lamp.calls == [True, False, True]
 
 
 def test_library_errors_become_spectrometer_errors():
