@@ -55,6 +55,7 @@ class DemoConfig:
     timeout_s: float = 900.0
     backend: str = "sim"  # robot_io backend: sim, or iiwa-twin (the FRI backend on the twin-backed stand-in)
     free_ports: bool = False  # launch on free loopback ports instead of deploy/launch.yaml's
+    ready_timeout_s: float = 0.0  # how long services may take to come up; 0 = deploy/launch.yaml's
 
 
 def _launch_config(cfg: DemoConfig, services: list[str], extra: dict[str, str]) -> launch.LaunchConfig:
@@ -64,6 +65,8 @@ def _launch_config(cfg: DemoConfig, services: list[str], extra: dict[str, str]) 
     base.extra_args = {**extra, "robot_io": f"--set backend={cfg.backend} {extra.get('robot_io', '')}".strip()}
     if cfg.free_ports:
         base.ports = launch.free_ports()
+    if cfg.ready_timeout_s > 0:
+        base.ready_timeout_s = cfg.ready_timeout_s
     return base
 
 

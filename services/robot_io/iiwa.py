@@ -232,14 +232,11 @@ class IiwaFriArm:
         q = np.asarray(state.getMeasuredJointPosition(), dtype=float)
         if self._q_prev is not None and self._last_stamp_ns is not None and stamp > self._last_stamp_ns:
             self._dq_meas = (q - self._q_prev) / ((stamp - self._last_stamp_ns) / 1e9)
-        missed = (self._last_stamp_ns is not None
-                  and stamp - self._last_stamp_ns > (1.0 + self.cfg.missed_cycle_tolerance) * period_ns)
-        if missed:
-            gap_ms = (stamp - (self._last_stamp_ns or 0)) / 1e6
+        gap_ns = 0 if self._last_stamp_ns is None else stamp - self._last_stamp_ns
         self._q_prev, self._last_stamp_ns = q, stamp
         problems = self._problems(state)
-        if missed:
-            problems.append((ArmFault.MISSED_CYCLE, f"controller clock jumped {gap_ms:.1f} ms"))
+        if gap_ns > (1.0 + self.cfg.missed_cycle_tolerance) * period_ns:
+            problems.append((ArmFault.MISSED_CYCLE, f"controller clock jumped {gap_ns / 1e6:.1f} ms"))
         self._waiting_for = problems
         if not self._armed:
             if not problems:
@@ -253,7 +250,8 @@ class IiwaFriArm:
     def _set_latch(self, fault: str, detail: str, stamp_ns: int | None = None) -> None:
         if self._latch is not None:
             return
-        self._latch = _Latch(fault, detail, self._last_stamp_ns if stamp_ns is None else stamp_ns)
+        stamp = stamp_ns if stamp_ns is not None else (self._last_stamp_ns or 0)
+        self._latch = _Latch(fault, detail, stamp)
         self._dq_cmd = np.zeros(7)
         log.error("FRI fault %s (%s): commanding stopped, holding; reset with the clear command", fault, detail)
 

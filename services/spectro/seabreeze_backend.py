@@ -93,7 +93,7 @@ class SeabreezeSpectrometer:
         try:
             if self._lamp is not None and self.cfg.lamp_on_open:
                 self._lamp.enable_lamp(True)
-            if period > 0:
+            if period > 0 and self._strobe is not None:
                 self._strobe.set_period_micros(period)
                 self._strobe.set_enable(True)
         except Exception as exc:  # seabreeze raises its own SeaBreezeError
