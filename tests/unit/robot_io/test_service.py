@@ -94,7 +94,7 @@ def test_queries_answer_every_command(running):
     assert hh.ok and hh.data["duration_s"] > hh.data["scan_s"] > 3.0
     assert ask(rig, "status").data["handheld"]["active"] is True
     assert ask(rig, "handheld", cancel=True).data == {"cancelled": True}
-    assert ask(rig, "clear").data == {"was_latched": False, "estop": False}
+    assert ask(rig, "clear").data == {"was_latched": False, "estop": False, "arm_faults_cleared": []}
 
 
 @pytest.mark.parametrize("command, args, message", [
