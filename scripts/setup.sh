@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iproute2 procps)
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iproute2 procps libusb-1.0-0)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

@@ -139,6 +139,7 @@ class IiwaFriArm:
         self._latch: _Latch | None = None
         self._waiting_for: list[tuple[str, str]] = [(ArmFault.SESSION, "no FRI state yet")]
         self.cycles = 0
+        self._kin: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._client = self._make_client(fri)
         self._app = fri.ClientApplication(self._client)
         if not self._app.connect(cfg.port, cfg.hostname or None):
@@ -290,6 +291,7 @@ class IiwaFriArm:
         """The arm moved outside FRI (a simulator teleport; never on the real arm): forget the
         command and measurement history, so the next command starts from the controller's position."""
         self._q_cmd = self._q_prev = self._last_stamp_ns = None
+        self._kin = None
         self._dq_cmd = np.zeros(7)
         self._dq_meas = np.zeros(7)
 
@@ -316,17 +318,27 @@ class IiwaFriArm:
         """Joint velocities from the last two measured positions (FRI reports no velocity), rad/s."""
         return self._dq_meas.copy()
 
+    def _kinematics(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tip position, rotation and Jacobian (DH model) at this cycle's measured angles, computed
+        once per FRI cycle (the control loop asks several times)."""
+        if self._kin is None or self._kin[0] != self.cycles:
+            q = self.q()
+            pos, rot = kin.tip_pose(q, self.cfg.probe_length_m)
+            self._kin = (self.cycles, pos, rot, kin.tip_jacobian(q, self.cfg.probe_length_m))
+        return self._kin[1], self._kin[2], self._kin[3]
+
     def tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Tip pose from the DH model at the measured joint angles."""
-        return kin.tip_pose(self.q(), self.cfg.probe_length_m)
+        pos, rot, _ = self._kinematics()
+        return pos.copy(), rot.copy()
 
     def tip_jacobian(self) -> np.ndarray:
         """Tip Jacobian from the DH model."""
-        return kin.tip_jacobian(self.q(), self.cfg.probe_length_m)
+        return self._kinematics()[2].copy()
 
     def tip_velocity(self) -> np.ndarray:
         """Tip linear velocity from the Jacobian and the measured joint velocity (m/s)."""
-        return self.tip_jacobian()[:3] @ self._dq_meas
+        return self._kinematics()[2][:3] @ self._dq_meas
 
     def command_joint_velocity(self, dq_rad_s: np.ndarray) -> None:
         """Joint velocity integrated into the position overlay from the next FRI cycle (ignored

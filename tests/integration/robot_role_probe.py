@@ -43,6 +43,10 @@ def main() -> int:
     from drs_scan import cli  # noqa: F401
 
     out["heavy_modules_loaded"] = sorted(m for m in ("torch", "mujoco", "sklearn") if m in sys.modules)
+    cli_help = subprocess.run([str(Path(sys.executable).parent / "drs"), "--help"], capture_output=True, text=True,
+                              timeout=120)
+    out["drs_help_rc"] = cli_help.returncode
+    out["drs_help_err"] = cli_help.stderr[-600:]
     out["pyseabreeze_devices"] = len(sb.import_spectrometers("pyseabreeze").list_devices())
 
     from common.bus import BusConfig, ZenohBus

@@ -47,6 +47,7 @@ def test_robot_role_imports_and_starts_without_torch_and_mujoco(tmp_path):
     found = json.loads(probe.stdout.strip().splitlines()[-1])
     assert not found["torch_installed"] and not found["mujoco_installed"]
     assert found["heavy_modules_loaded"] == [], found
+    assert found["drs_help_rc"] == 0, found["drs_help_err"]  # the drs command line works on the robot PC
     assert found["pyseabreeze_devices"] == 0  # python-seabreeze's pyusb backend runs (no device here)
     assert found["alive"] == ["robot_io", "servo", "spectro"], found["logs_tail"]
     assert found["robot_state"] == {"mode": "idle", "faults": []}, found  # FRI commanding, no fault
