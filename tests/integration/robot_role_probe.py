@@ -82,9 +82,15 @@ def main() -> int:
                     break
                 time.sleep(0.1)
             out["alive"] = sorted(k.rsplit("/", 1)[-1] for k in watch.alive_keys())
-            item = states.recv(timeout_s=20.0)
-            state = decode(item.payload, RobotState) if item is not None else None
-            out["robot_state"] = None if state is None else {"mode": state.mode, "faults": state.faults}
+            seen: list[dict[str, object]] = []
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline and (not seen or seen[-1]["faults"]):
+                item = states.recv(timeout_s=1.0)
+                if item is not None:
+                    state = decode(item.payload, RobotState)
+                    seen.append({"mode": state.mode, "faults": state.faults})
+            out["robot_state_first"] = seen[0] if seen else None  # during the FRI start sequence
+            out["robot_state"] = seen[-1] if seen else None
     finally:
         for p in procs.values():
             if p.poll() is None:
