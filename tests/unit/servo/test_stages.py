@@ -418,6 +418,14 @@ def test_estop_message_and_robot_modes_abort_without_retract(fd: Feeder) -> None
     fd.step()
     assert fd.stage == Stage.ABORTED and "protective stop" in fd.ctl.reason
     assert fd.cmds[-1] is None
+    fd.mode = RobotMode.SERVO
+    fd.step()
+    fd.submit()
+    fd.mode = RobotMode.ARM_FAULT  # the real arm's interface faulted (FRI): abort, refuse new lines
+    fd.step()
+    assert fd.stage == Stage.ABORTED and "arm fault" in fd.ctl.reason
+    assert fd.cmds[-1] is None
+    assert "arm fault" in fd.submit()
 
 
 def test_target_refused_without_robot() -> None:
