@@ -146,7 +146,7 @@ def make_backend(cfg: Any) -> tuple[Arm, bool]:
         return KinematicArm(cfg.kinematic), False
     if cfg.backend == "sim":
         try:
-            sim = importlib.import_module("services.robot_io.sim")
+            sim = importlib.import_module("services.robot_io.sim.twin")  # imports MuJoCo
         except ImportError as exc:
             raise BackendUnavailableError(f"sim backend: cannot import services.robot_io.sim ({exc}); "
                                           "pip install 'drs-scan[sim]'") from exc
@@ -161,6 +161,7 @@ def make_backend(cfg: Any) -> tuple[Arm, bool]:
     if cfg.backend == "iiwa-twin":
         try:
             standin = importlib.import_module("services.robot_io.sim.fri_standin")
+            importlib.import_module("services.robot_io.sim.twin")  # imports MuJoCo
         except ImportError as exc:
             raise BackendUnavailableError(f"iiwa-twin backend needs the MuJoCo twin ({exc}): "
                                           "pip install 'drs-scan[sim]'") from exc

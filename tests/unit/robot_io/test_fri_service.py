@@ -3,11 +3,14 @@ FRI fault is on drs/robot/state at once, holds the arm, refuses twists and needs
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
+import pytest
 
 from common.bus import FakeBus, FakeHub
 from common.schemas import ArmFault, Reply, Request, RobotMode
-from services.robot_io.backends import KinematicConfig
+from services.robot_io.backends import BackendUnavailableError, KinematicConfig, make_backend
 from services.robot_io.config import RobotIoConfig
 from services.robot_io.iiwa import IiwaConfig
 from services.robot_io.service import bootstrap
@@ -78,3 +81,23 @@ def test_clear_is_refused_while_the_session_is_not_commanding():
     assert not reply.ok and "session MONITORING_READY" in reply.error
     status = rig.svc._cmd_status({})
     assert status["mode"] == RobotMode.ARM_FAULT and status["arm_fault"].startswith(ArmFault.SESSION)
+
+
+def test_iiwa_twin_backend_from_config_is_the_fri_backend_on_the_twin():
+    arm, is_twin = make_backend(RobotIoConfig(backend="iiwa-twin", sim={"render_threads": False}))
+    try:
+        assert isinstance(arm, FriTwin) and is_twin and arm.faults() == []
+        assert arm.fri.cfg.probe_length_m == pytest.approx(arm.twin.probe_length_m)  # the twin's tool
+        np.testing.assert_allclose(arm.tip_pose()[0], arm.twin.tip_pose()[0], atol=1e-6)
+    finally:
+        arm.close()
+
+
+@pytest.mark.parametrize("backend", ["sim", "iiwa-twin"])
+def test_twin_backends_without_mujoco_name_the_extra(monkeypatch, backend):
+    monkeypatch.setitem(sys.modules, "mujoco", None)
+    keep = ("services.robot_io.sim.config", "services.robot_io.sim.fri_standin")  # MuJoCo-free
+    for name in [m for m in sys.modules if m.startswith("services.robot_io.sim.") and m not in keep]:
+        monkeypatch.delitem(sys.modules, name)  # the twin's modules import again, without MuJoCo
+    with pytest.raises(BackendUnavailableError, match=r"drs-scan\[sim\]"):
+        make_backend(RobotIoConfig(backend=backend))
