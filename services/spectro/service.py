@@ -394,6 +394,7 @@ class SpectroService:
             "missed_messages": dict(self.decoder.missed),
             "recording": str(self.recorder.path) if self.recorder is not None else "",
             "robot_clock_ns": self.clock.now_ns(),
+            "light_control": getattr(self.spectrometer, "light_control", "automatic"),  # sim: switches itself
         }
 
 

@@ -220,6 +220,7 @@ def test_stale_first_spectra_are_discarded_after_an_integration_change_on_the_em
         assert reads[-2:] == [6000, 6000] and spec._spec.integration_time_micros_limits[0] <= 6000
         again = svc._cmd_integration({"integration_time_us": 6000})  # no change: nothing discarded
         assert again.ok and svc.counters.discarded_stale - before == 2
+        assert svc.status()["light_control"] == "operator"  # seatease cannot switch its light
     finally:
         svc.close()
 
