@@ -6,6 +6,7 @@ several systems can share one Zenoh network.
 | robot/state | robot_io → servo, spectro, eval | RobotState |
 | camera/scene | robot_io → perception | Image (rgb8 or jpeg) |
 | camera/wrist | robot_io → perception | Image (mono8) |
+| robot/camera_info/<camera> | robot_io → perception, tools | CameraInfo (intrinsics, clock offset; 1 Hz) |
 | perception/features | perception → servo | Features |
 | perception/height | perception → servo | Height |
 | servo/target | CLI → servo | Target (msgpack or JSON) |
@@ -85,6 +86,14 @@ class Keys:
     def alive(self, service: str) -> str:
         """Liveliness token key of ``service``."""
         return self._k(f"alive/{service}")
+
+    def camera_info(self, camera: str) -> str:
+        """CameraInfo key of ``camera`` (``scene``, ``wrist``)."""
+        return self._k(f"robot/camera_info/{camera}")
+
+    def camera(self, camera: str) -> str:
+        """Image key of ``camera``: ``camera/scene``, ``camera/wrist`` or ``camera/<name>``."""
+        return self._k(f"camera/{camera}")
 
     def robot_cmd(self, command: str) -> str:
         """Queryable key of a robot_io command (reset, sample, place, seed, handheld, clear, status)."""

@@ -112,6 +112,39 @@ class Image:
 
 
 @dataclass
+class CameraInfo:
+    """A camera's intrinsics and clock mapping, robot_io → perception and tools, at ``info_hz``
+    (1 Hz) on ``drs/robot/camera_info/<camera>``.
+
+    Pinhole model of the published image (pixels; u right, v down, pixel centres at integers):
+    ``u = fx_px * x / z + cx_px``; all zero = unknown (a ``uvc`` camera without a calibration).
+    ``distortion_model`` is ``none``, ``plumb_bob`` (OpenCV k1 k2 p1 p2 k3) or ``brown_conrady``
+    (RealSense), with its ``distortion`` coefficients. ``backend`` is the camera source (``twin``,
+    ``uvc``, ``realsense``, ``replay``); ``clock_offset_ns`` is ``robot time - host monotonic time``
+    on the camera's host as robot_io maps it, ``clock_spread_ns`` the scatter of its observations
+    (0 where frames are stamped with robot time directly: twin, files, recordings).
+    """
+
+    SCHEMA: ClassVar[str] = "drs.CameraInfo"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    camera: str
+    width: int
+    height: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    distortion_model: str = "none"
+    distortion: list[float] = field(default_factory=list)
+    backend: str = ""
+    device: str = ""
+    clock_offset_ns: int = 0
+    clock_spread_ns: int = 0
+
+
+@dataclass
 class Twist:
     """Commanded linear velocity of the probe tip in the world frame (m/s), servo → robot_io.
 
@@ -289,6 +322,7 @@ class Reply:
 MESSAGE_TYPES: tuple[type, ...] = (
     RobotState,
     Image,
+    CameraInfo,
     Twist,
     Features,
     Height,

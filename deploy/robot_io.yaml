@@ -2,22 +2,86 @@
 # Mirrors the defaults of services/robot_io/config.py (a unit test checks it); override with
 # `--set a.b=value` (e.g. --set backend=kinematic --set real_time_factor=0.5).
 
-backend: sim               # sim (MuJoCo twin) | kinematic (no physics, no cameras) | iiwa (real arm, FRI)
+backend: sim               # sim (MuJoCo twin) | kinematic (no physics) | iiwa (real arm, FRI) | cameras (no arm: cameras only)
 real_time_factor: 1.0      # robot time per wall time; 0 = as fast as possible (iiwa: the arm's clock paces)
 state_hz: 200.0            # RobotState rate, robot time (>= 100)
 truth_hz: 30.0             # SimTruth rate, robot time (sim only)
 scene:                     # third-person camera -> drs/camera/scene
   enabled: true
+  source: twin             # twin (backend sim) | uvc | realsense | replay (services/robot_io/cameras/)
   hz: 30.0
   encoding: raw            # raw (rgb8) on one host, jpeg across hosts
   jpeg_quality: 85
   mono: false
+  info_hz: 1.0             # CameraInfo (intrinsics, clock offset) -> drs/robot/camera_info/<camera>
+  uvc:                     # source uvc: OpenCV VideoCapture
+    device: ''             # /dev/video0 | 0 | a video file | rtsp://...
+    api: any               # any | v4l2 | ffmpeg | gstreamer
+    width_px: 0            # 0 = the device's default
+    height_px: 0
+    fps: 0.0
+    fourcc: ''             # e.g. MJPG
+    auto_exposure: true
+    exposure: 0.0          # CAP_PROP_EXPOSURE (driver units) when auto_exposure is false
+    loop: false            # a video file starts again at its end
+    latency_ms: 0.0        # exposure-to-read latency subtracted from the read time
+    intrinsics: {fx_px: 0.0, fy_px: 0.0, cx_px: 0.0, cy_px: 0.0, distortion_model: none, distortion: []}
+  realsense:               # source realsense: pyrealsense2 (the D405)
+    serial: ''             # empty = the only RealSense connected
+    stream: color          # color | infrared | depth
+    infrared_index: 1
+    width_px: 640
+    height_px: 480
+    fps: 30
+    auto_exposure: true
+    exposure_us: 8500.0    # manual exposure when auto_exposure is false
+    gain: 16.0
+    depth_max_mm: 500.0
+    bag_file: ''           # play a recording (.db3/.bag) instead of a device
+    timeout_ms: 1000
+  replay:                  # source replay: frames of a session recording
+    file: ''
+    topic: ''              # default drs/camera/<camera>
+    loop: false
+    intrinsics: {fx_px: 0.0, fy_px: 0.0, cx_px: 0.0, cy_px: 0.0, distortion_model: none, distortion: []}
 wrist:                     # wrist camera -> drs/camera/wrist
   enabled: true
+  source: twin
   hz: 30.0
   encoding: raw
   jpeg_quality: 85
   mono: true               # grey (mono8)
+  info_hz: 1.0             # CameraInfo (intrinsics, clock offset) -> drs/robot/camera_info/<camera>
+  uvc:                     # source uvc: OpenCV VideoCapture
+    device: ''             # /dev/video0 | 0 | a video file | rtsp://...
+    api: any               # any | v4l2 | ffmpeg | gstreamer
+    width_px: 0            # 0 = the device's default
+    height_px: 0
+    fps: 0.0
+    fourcc: ''             # e.g. MJPG
+    auto_exposure: true
+    exposure: 0.0          # CAP_PROP_EXPOSURE (driver units) when auto_exposure is false
+    loop: false            # a video file starts again at its end
+    latency_ms: 0.0        # exposure-to-read latency subtracted from the read time
+    intrinsics: {fx_px: 0.0, fy_px: 0.0, cx_px: 0.0, cy_px: 0.0, distortion_model: none, distortion: []}
+  realsense:               # source realsense: pyrealsense2 (the D405)
+    serial: ''             # empty = the only RealSense connected
+    stream: color          # color | infrared | depth
+    infrared_index: 1
+    width_px: 640
+    height_px: 480
+    fps: 30
+    auto_exposure: true
+    exposure_us: 8500.0    # manual exposure when auto_exposure is false
+    gain: 16.0
+    depth_max_mm: 500.0
+    bag_file: ''           # play a recording (.db3/.bag) instead of a device
+    timeout_ms: 1000
+  replay:                  # source replay: frames of a session recording
+    file: ''
+    topic: ''              # default drs/camera/<camera>
+    loop: false
+    intrinsics: {fx_px: 0.0, fy_px: 0.0, cx_px: 0.0, cy_px: 0.0, distortion_model: none, distortion: []}
 control:                   # Cartesian velocity -> joint velocity (damped least squares)
   orientation_gain_1_s: 5.0
   max_angular_rad_s: 0.5

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .backends import KinematicConfig
+from .cameras.config import CameraConfig
 from .control import ControlConfig
 from .handheld import HandheldParams
 from .iiwa import IiwaConfig
@@ -13,27 +14,13 @@ from .safety import SafetyConfig
 
 
 @dataclass
-class CameraConfig:
-    """Publication of one camera."""
-
-    enabled: bool = True
-    """Render and publish this camera."""
-    hz: float = 30.0
-    """Frame rate in robot time."""
-    encoding: str = "raw"
-    """``raw`` (rgb8 / mono8) for one host, ``jpeg`` across hosts."""
-    jpeg_quality: int = 85
-    """JPEG quality (1-100) when ``encoding`` is ``jpeg``."""
-    mono: bool = False
-    """Convert a colour frame to grey (mono8) before publishing."""
-
-
-@dataclass
 class RobotIoConfig:
     """robot_io: backend, loop timing, publication rates, controller, safety, hand-held model."""
 
     backend: str = "sim"
-    """``sim`` (MuJoCo twin), ``kinematic`` (no physics, no cameras) or ``iiwa`` (real arm, FRI)."""
+    """``sim`` (MuJoCo twin), ``kinematic`` (no physics), ``iiwa`` (real arm, FRI) or ``cameras``
+    (no arm: this process only publishes its cameras whose source is not ``twin``, stamped on
+    the robot clock of the RobotState another robot_io publishes)."""
     real_time_factor: float = 1.0
     """Robot time per wall time the loop is paced to; 0 = as fast as possible."""
     state_hz: float = 200.0
@@ -41,9 +28,9 @@ class RobotIoConfig:
     truth_hz: float = 30.0
     """SimTruth rate in robot time (sim only)."""
     scene: CameraConfig = field(default_factory=CameraConfig)
-    """Third-person camera (rgb8)."""
+    """Third-person camera (rgb8) -> ``drs/camera/scene``."""
     wrist: CameraConfig = field(default_factory=lambda: CameraConfig(mono=True))
-    """Wrist camera (grey)."""
+    """Wrist camera (grey) -> ``drs/camera/wrist``."""
     control: ControlConfig = field(default_factory=ControlConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     handheld: HandheldParams = field(default_factory=HandheldParams)

@@ -8,8 +8,9 @@ One control loop thread owns the arm. Every control period (robot time) it
 3. asks the safety layer for the tip velocity it may execute (the hand-held driver, when active,
    offers its own twists through the same path) and resolves it to joint velocities with the
    :class:`CartesianController`;
-4. publishes RobotState (``state_hz``), both camera images (``hz`` of each camera) and, for the
-   twin, SimTruth (``truth_hz``), all stamped with the robot clock and scheduled on it;
+4. publishes RobotState (``state_hz``), both camera images (``hz`` of each camera: the twin's
+   renders or a source of :mod:`services.robot_io.cameras`), their CameraInfo (``info_hz``) and,
+   for the twin, SimTruth (``truth_hz``), all stamped with the robot clock and scheduled on it;
 5. steps the arm, and paces robot time to ``real_time_factor`` (wall-clock pacing only).
 
 ``bootstrap`` wires everything from a config and a bus (tests pass a :class:`~common.bus.FakeBus`
@@ -40,6 +41,7 @@ from common.service import stop_event_on_signals
 from . import kinematics as kin
 from .arm import Arm, Camera
 from .backends import make_backend
+from .cameras import ClockMap, Intrinsics, SourceStream, camera_info, host_ns, make_source, twin_intrinsics
 from .config import CameraConfig, RobotIoConfig
 from .control import CartesianController, Resolution
 from .handheld import HandheldDriver, HandheldParams, make_path_trajectory
@@ -184,7 +186,10 @@ class RobotIoService:
             "seed": self._cmd_seed, "handheld": self._cmd_handheld, "status": self._cmd_status,
             "clear": self._cmd_clear,
         }
-        self._cameras = self._camera_plan()
+        self.clock = ClockMap()
+        """Host monotonic clock -> robot clock, for the live cameras' frames (observed every step)."""
+        self._cameras: list[CameraStream | SourceStream] = self._camera_plan()
+        self._camera_infos = self._camera_info_plan()
         self._state_rate = StampRate(cfg.state_hz)
         self._truth_rate = StampRate(cfg.truth_hz)
         self._seq: dict[str, int] = {}
@@ -206,19 +211,43 @@ class RobotIoService:
 
     # ------------------------------------------------------------ set-up helpers
 
-    def _camera_plan(self) -> list[CameraStream]:
+    def _camera_plan(self) -> list[CameraStream | SourceStream]:
+        """A stream per enabled camera: the twin's own (source ``twin``), or the configured
+        source built by :func:`services.robot_io.cameras.make_source`."""
         cams = getattr(self.twin, "cameras", None) or getattr(self.arm, "cameras", None) or {}
-        plan = []
-        for name, cam in cams.items():
+        plan: list[CameraStream | SourceStream] = []
+        for name in dict.fromkeys([*cams, "scene", "wrist"]):
             cam_cfg = getattr(self.cfg, name, None)
             if not isinstance(cam_cfg, CameraConfig):
                 cam_cfg = CameraConfig()
             if not cam_cfg.enabled:
                 continue
             key = {"scene": self.keys.camera_scene, "wrist": self.keys.camera_wrist}.get(
-                name, f"{self.keys.prefix}/camera/{name}")
-            plan.append(CameraStream(name, cam, cam_cfg, key))
+                name, self.keys.camera(name))
+            if cam_cfg.source != "twin":
+                source = make_source(name, cam_cfg, prefix=self.keys.prefix)
+                plan.append(SourceStream(name, source, cam_cfg, key, self.clock, encode_frame))
+            elif name in cams:
+                plan.append(CameraStream(name, cams[name], cam_cfg, key))
+            elif name in ("scene", "wrist"):
+                log.info("camera %s: source twin, but the %s backend renders no frames: not published",
+                         name, self.cfg.backend)
         return plan
+
+    def _camera_info_plan(self) -> list[tuple[str, StampRate, Intrinsics, str, str, bool]]:
+        """(camera, rate, intrinsics, backend, device, live) of each stream's CameraInfo."""
+        out = []
+        for stream in self._cameras:
+            live = False
+            if isinstance(stream, SourceStream):
+                desc = stream.source.describe()
+                intr, backend, device = stream.source.intrinsics(), str(desc["backend"]), str(desc["device"])
+                live = stream.reader is not None
+            else:
+                intr, backend, device = twin_intrinsics(stream.name, self.twin, stream.cam), "twin", stream.name
+            if stream.cfg.info_hz > 0:
+                out.append((stream.name, StampRate(stream.cfg.info_hz), intr, backend, device, live))
+        return out
 
     def _truth_sample_id(self) -> str:
         return self.twin.truth().sample_id if self.twin is not None else ""
@@ -466,6 +495,11 @@ class RobotIoService:
         for stream in self._cameras:
             for img in stream.poll(now_ns):
                 self.bus.publish(stream.key, img, QoS.IMAGE)
+        for name, rate, intr, backend, device, live in self._camera_infos:
+            if rate.due(now_ns):
+                info = camera_info(name, intr, stamp_ns=now_ns, seq=self._next_seq(f"info/{name}"), backend=backend,
+                                   device=device, clock=self.clock if live else None)
+                self.bus.publish(self.keys.camera_info(name), info, QoS.DATA)
         if self.twin is not None and self._truth_rate.due(now_ns):
             self._publish_truth(now_ns)
 
@@ -528,6 +562,7 @@ class RobotIoService:
         self.arm.command_joint_velocity(self._joint_command(out))
         self._publish(now, out, self.last_resolution)
         self.arm.step()
+        self.clock.observe(self.arm.time_ns(), host_ns())
         self.steps += 1
 
     def _update_rtf(self) -> None:
@@ -567,6 +602,9 @@ class RobotIoService:
     def close(self) -> None:
         """Stop the loop and release the arm (renderers, FRI connection)."""
         self.stop()
+        for stream in self._cameras:
+            if isinstance(stream, SourceStream):
+                stream.close()
         closer = getattr(self.arm, "close", None)
         if closer is not None:
             closer()
@@ -587,6 +625,10 @@ def bootstrap(cfg: RobotIoConfig, *, bus: Bus, arm: Arm | None = None, twin: Any
 def run(cfg: RobotIoConfig, bus_cfg: BusConfig) -> int:
     """Run the service until SIGINT/SIGTERM; returns the exit code."""
     limit_threads(cfg.threads)
+    if cfg.backend == "cameras":
+        from .cameras.node import run_cameras
+
+        return run_cameras(cfg, bus_cfg)
     stop = stop_event_on_signals()
     with open_bus(bus_cfg) as bus:
         svc = bootstrap(cfg, bus=bus, keys=Keys(bus_cfg.key_prefix))

@@ -31,6 +31,8 @@ EXAMPLES = [
                      "lamb_liver", [0.1, 0.2]),
     schemas.Request("reset", {"seed": 3, "sample": "lamb_liver"}),
     schemas.Reply(False, "unknown sample 'x'", {}),
+    schemas.CameraInfo(10, 0, "wrist", 640, 480, 433.1, 433.2, 319.5, 239.5, "brown_conrady",
+                       [0.0, 0.01, 0.0, 0.0, 0.0], "realsense", "D405 S/N 1", -1234, 56),
 ]
 
 
