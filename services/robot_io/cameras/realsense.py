@@ -2,9 +2,11 @@
 
 pyrealsense2 is imported when the camera is opened; a missing library is a
 :class:`BackendUnavailableError` naming ``pip install pyrealsense2``, a missing device one
-naming the serial and the udev rules. The same code opens a device by serial number
-(``config.enable_device``) or plays a recording (``config.enable_device_from_file``; the tests
-record a ``rs.software_device`` with ``rs.recorder`` and play it back through this class).
+naming the serial and the udev rules. The same code opens a device by serial number among the
+context's devices, whether a connected camera or a recording loaded into the context
+(``context.load_device``, played back not in real time); the tests record a
+``rs.software_device`` with ``rs.recorder`` and play it back through this class. The stream's
+sensor is opened on the matching profile and delivers into a ``rs.frame_queue``.
 
 Streams: ``color`` (rgb8), ``infrared`` (y8) or ``depth`` (z16, published as mono8 scaled over
 ``depth_max_mm``). Exposure: auto, or manual ``exposure_us`` and ``gain`` on the stream's sensor.
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import time
 from typing import Any
 
@@ -26,6 +29,9 @@ from .config import RealsenseConfig
 from .errors import BackendUnavailableError
 
 log = logging.getLogger(__name__)
+
+PLAYBACK_QUEUE = 64
+"""Frames of a recording held for robot_io to take in order (a live camera keeps only the newest)."""
 
 UDEV_FIX = ("install librealsense's udev rules (99-realsense-libusb.rules from "
             "https://github.com/IntelRealSense/librealsense/blob/master/config/, then "
@@ -56,52 +62,66 @@ class RealsenseCamera:
         self.name, self.cfg = name, cfg
         self._rs = rs = import_rs()
         self.live = not cfg.bag_file
-        if self.live:
-            serials = connected_serials(rs)
-            if not serials or (cfg.serial and cfg.serial not in serials):
-                want = f"serial {cfg.serial}" if cfg.serial else "any serial"
-                raise BackendUnavailableError(
-                    f"camera {name}: no RealSense with {want} (connected: {serials or 'none'}); {UDEV_FIX}")
-        self._pipe = rs.pipeline()
-        config = rs.config()
-        if self.live:
-            if cfg.serial:
-                config.enable_device(cfg.serial)
-        else:
-            config.enable_device_from_file(cfg.bag_file, repeat_playback=False)
-        kind, fmt, index = {"color": (rs.stream.color, rs.format.rgb8, -1),
-                            "infrared": (rs.stream.infrared, rs.format.y8, cfg.infrared_index),
-                            "depth": (rs.stream.depth, rs.format.z16, -1)}[cfg.stream]
-        if index >= 0:
-            config.enable_stream(kind, index, cfg.width_px, cfg.height_px, fmt, cfg.fps)
-        else:
-            config.enable_stream(kind, cfg.width_px, cfg.height_px, fmt, cfg.fps)
-        try:
-            profile = self._pipe.start(config)
-        except RuntimeError as exc:
-            raise BackendUnavailableError(f"camera {name}: RealSense pipeline did not start ({exc}); {UDEV_FIX}") from exc
-        self._device = profile.get_device()
-        self.serial = self._device.get_info(rs.camera_info.serial_number)
-        if cfg.serial and self.serial != cfg.serial:
-            self._pipe.stop()
-            raise BackendUnavailableError(f"camera {name}: opened serial {self.serial}, configured {cfg.serial}")
+        self._ctx = rs.context()
         if not self.live:
-            self._device.as_playback().set_real_time(False)  # every recorded frame, in order
-        stream = profile.get_stream(kind, index) if index >= 0 else profile.get_stream(kind)
-        self._video = stream.as_video_stream_profile()
+            if not os.path.exists(cfg.bag_file):
+                raise BackendUnavailableError(f"camera {name}: RealSense recording {cfg.bag_file!r} not found")
+            loaded = self._ctx.load_device(cfg.bag_file)
+            playback = loaded.as_playback()
+            playback.set_real_time(True)  # at the recorded pace, into a deep queue: every frame, in order
+            playback.set_status_changed_callback(lambda status: None)
+        self._device = self._find_device()
+        self.serial = self._device.get_info(rs.camera_info.serial_number)
+        kind, fmt, index = {"color": (rs.stream.color, rs.format.rgb8, 0),
+                            "infrared": (rs.stream.infrared, rs.format.y8, cfg.infrared_index),
+                            "depth": (rs.stream.depth, rs.format.z16, 0)}[cfg.stream]
+        self._sensor_, self._video = self._find_profile(kind, fmt, index)
+        if self.live:
+            self._apply_exposure()
+        # a live camera: only the newest frame; a recording: every frame, read at robot_io's pace
+        self._queue = rs.frame_queue(2 if self.live else PLAYBACK_QUEUE, keep_frames=not self.live)
+        try:
+            self._sensor_.open(self._video)
+            self._sensor_.start(self._queue)
+        except RuntimeError as exc:
+            raise BackendUnavailableError(f"camera {name}: RealSense stream did not start ({exc}); {UDEV_FIX}") from exc
         self._intr = self._video.get_intrinsics()
         self.width, self.height = self._intr.width, self._intr.height
         self._depth_scale_m = self._depth_scale() if cfg.stream == "depth" else 0.0
-        if self.live:
-            self._apply_exposure()
+
+    def _find_device(self) -> Any:
+        """The device of the configured serial (a connected camera, or the loaded recording)."""
+        rs, cfg = self._rs, self.cfg
+        devices = {d.get_info(rs.camera_info.serial_number): d for d in self._ctx.query_devices()}
+        if cfg.serial in devices:
+            return devices[cfg.serial]
+        if not cfg.serial and len(devices) == 1:
+            return next(iter(devices.values()))
+        want = f"serial {cfg.serial}" if cfg.serial else "exactly one device (set realsense.serial)"
+        where = f"in {cfg.bag_file}" if not self.live else "connected"
+        raise BackendUnavailableError(f"camera {self.name}: no RealSense with {want} ({where}: "
+                                      f"{sorted(devices) or 'none'}); {UDEV_FIX}")
+
+    def _find_profile(self, kind: Any, fmt: Any, index: int) -> tuple[Any, Any]:
+        """(sensor, video stream profile) of the configured stream, size and rate."""
+        cfg = self.cfg
+        offered = []
+        for sensor in self._device.query_sensors():
+            for prof in sensor.get_stream_profiles():
+                if prof.stream_type() != kind or not prof.is_video_stream_profile():
+                    continue
+                video = prof.as_video_stream_profile()
+                offered.append(f"{video.width()}x{video.height()}@{video.fps()} {prof.format()}")
+                if (prof.format() == fmt and (index == 0 or prof.stream_index() == index)
+                        and (video.width(), video.height()) == (cfg.width_px, cfg.height_px)
+                        and video.fps() == cfg.fps):
+                    return sensor, video
+        raise BackendUnavailableError(
+            f"camera {self.name}: {cfg.stream} {cfg.width_px}x{cfg.height_px}@{cfg.fps} not offered by "
+            f"S/N {self.serial} (offers {offered or 'no ' + cfg.stream + ' stream'})")
 
     def _sensor(self) -> Any:
-        for s in self._device.query_sensors():
-            if self.cfg.stream == "color" and s.is_color_sensor():
-                return s
-            if self.cfg.stream != "color" and s.is_depth_sensor():
-                return s
-        return self._device.query_sensors()[0]  # the D405 has one sensor for everything
+        return self._sensor_
 
     def _depth_scale(self) -> float:
         sensor = self._sensor()
@@ -135,15 +155,11 @@ class RealsenseCamera:
     def read(self) -> CameraFrame | None:
         """The next frame of the stream; None when none came within ``timeout_ms`` (or the
         recording ended)."""
-        ok, frames = self._pipe.try_wait_for_frames(self.cfg.timeout_ms)
-        if not ok:
+        ok, frame = self._queue.try_wait_for_frame(self.cfg.timeout_ms)
+        if not ok or not frame:
             return None
         cfg = self.cfg
-        frame = {"color": lambda: frames.get_color_frame(),
-                 "infrared": lambda: frames.get_infrared_frame(cfg.infrared_index),
-                 "depth": lambda: frames.get_depth_frame()}[cfg.stream]()
-        if not frame:
-            return None
+        self.frame_number = int(frame.get_frame_number())
         data = np.asanyarray(frame.get_data())
         if cfg.stream == "depth":
             mm = data.astype(np.float32) * (self._depth_scale_m * 1000.0)
@@ -170,5 +186,8 @@ class RealsenseCamera:
                 "fps": float(self._video.fps())}
 
     def close(self) -> None:
-        """Stop the pipeline."""
-        self._pipe.stop()
+        """Stop the stream and release the device (unload a recording)."""
+        self._sensor_.stop()
+        self._sensor_.close()
+        if not self.live:
+            self._ctx.unload_device(self.cfg.bag_file)
