@@ -68,7 +68,7 @@ class RealsenseCamera:
                 raise BackendUnavailableError(f"camera {name}: RealSense recording {cfg.bag_file!r} not found")
             loaded = self._ctx.load_device(cfg.bag_file)
             playback = loaded.as_playback()
-            playback.set_real_time(True)  # at the recorded pace, into a deep queue: every frame, in order
+            playback.set_real_time(False)  # as fast as robot_io takes them, into a deep queue, in order
             playback.set_status_changed_callback(lambda status: None)
         self._device = self._find_device()
         self.serial = self._device.get_info(rs.camera_info.serial_number)
