@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT_IO_YAML = ROOT / "deploy" / "robot_io.yaml"
 SPECTRO_YAML = ROOT / "deploy" / "spectro.yaml"
+ARM_DEVICES = {"sim": "MuJoCo twin (iiwa 14)", "kinematic": "kinematic iiwa 14", "iiwa": "KUKA LBR iiwa 14 (FRI)"}
 
 
 @dataclass
@@ -88,9 +89,8 @@ def check_arm(cfg: Any, steps: int = 200) -> tuple[RigRow, Any]:
     if cfg.backend == "iiwa":
         bridge = getattr(arm, "_fri", None)
         version = f"FRI bridge {getattr(bridge, '__name__', '?')} {getattr(bridge, '__version__', '')}".strip()
-    row = RigRow("arm", "arm", True, cfg.backend, device={"sim": "MuJoCo twin (iiwa 14)", "kinematic": "kinematic iiwa 14",
-                                                            "iiwa": "KUKA LBR iiwa 14 (FRI)"}.get(cfg.backend, cfg.backend),
-                 version=version, rate_hz=1.0 / arm.control_period_s,
+    device = ARM_DEVICES.get(cfg.backend, cfg.backend)
+    row = RigRow("arm", "arm", True, cfg.backend, device=device, version=version, rate_hz=1.0 / arm.control_period_s,
                  clock=f"robot - host = {clock.offset_ns / 1e6:.3f} ms (spread {clock.spread_ns / 1e6:.3f} ms)",
                  details={"control_period_s": arm.control_period_s, "is_twin": is_twin, "steps": n,
                           "real_time_factor_max": robot_s / wall if wall > 0 else 0.0,

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from ._bench_registry import add_bench, emit_json
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rig", help="the real cell: what this host finds (drs rig check)")
@@ -19,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--arm-steps", type=int, default=200, help="control steps of the twin/kinematic arm")
     c.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON")
     c.set_defaults(func=cmd_rig_check)
+    register_bench(sub)
 
 
 def cmd_rig_check(args: argparse.Namespace) -> int:
@@ -37,3 +40,80 @@ def cmd_rig_check(args: argparse.Namespace) -> int:
         write_json(rows, args.json)
         print(f"drs: rig check written to {args.json}")
     return 0 if all_found(rows) else 1
+
+
+def register_bench(sub: argparse._SubParsersAction) -> None:
+    """``drs bench camera-clock``: the camera-only robot_io's host->robot clock map over Zenoh."""
+    p = add_bench(sub, "camera-clock", "error of the camera host's robot-clock mapping over Zenoh loopback",
+                  cmd_bench_camera_clock)
+    p.add_argument("--seconds", type=float, default=5.0, help="run length (wall time)")
+    p.add_argument("--state-hz", type=float, default=200.0, help="RobotState rate of the stand-in arm")
+
+
+def cmd_bench_camera_clock(args: argparse.Namespace) -> int:
+    """An arm stand-in publishes RobotState stamped ``host_ns + K`` (a known robot clock) on one
+    Zenoh session; a second session maps its host clock as the camera-only robot_io does
+    (:class:`~services.robot_io.cameras.ClockMap` fed with each state's stamp and arrival time).
+    Every 10 ms the mapped offset is compared with K: its error is the mapping error of a frame's
+    stamp (same host, so the true offset is known). Medians and p99 of |error| after the first second."""
+    import threading
+    import time
+
+    import numpy as np
+
+    from common.bus import BusConfig, QoS, ZenohBus
+    from common.codec import decode
+    from common.keys import Keys
+    from common.rate import WallRate
+    from common.schemas import RobotState
+    from services.robot_io.cameras import ClockMap, host_ns
+    from drs_scan.launch import free_ports
+
+    k_ns = 123_456_789_000
+    endpoint = f"tcp/127.0.0.1:{next(iter(free_ports().values()))}"
+    keys = Keys()
+    arm_bus, cam_bus = ZenohBus(BusConfig(listen=[endpoint])), ZenohBus(BusConfig(connect=[endpoint]))
+    clock, stop = ClockMap(), threading.Event()
+    latencies: list[int] = []
+
+    def on_state(item) -> None:  # noqa: ANN001 - a bus Received
+        msg = decode(item.payload, RobotState)
+        clock.observe(msg.stamp_ns, item.wall_ns)
+        latencies.append(item.wall_ns - (msg.stamp_ns - k_ns))
+
+    cam_bus.subscribe(keys.robot_state, capacity=256, handler=on_state)
+
+    def arm() -> None:
+        pacer, seq = WallRate(args.state_hz), 0
+        while not stop.is_set():
+            cam_state = RobotState(host_ns() + k_ns, seq, [0.0] * 7, [0.0] * 7, [0.5, 0, 0.2], [0, 1, 0, 0],
+                                   [0, 0, 0], [0, 0, 0], "idle")
+            arm_bus.publish(keys.robot_state, cam_state, QoS.DATA)
+            seq += 1
+            pacer.sleep()
+
+    thread = threading.Thread(target=arm, daemon=True)
+    thread.start()
+    errors, spreads = [], []
+    t0 = time.monotonic()
+    sampler = WallRate(100.0)
+    while time.monotonic() - t0 < args.seconds:
+        sampler.sleep()
+        if clock.synced and time.monotonic() - t0 > 1.0:
+            errors.append(clock.offset_ns - k_ns)
+            spreads.append(clock.spread_ns)
+    stop.set()
+    thread.join(2.0)
+    cam_bus.close()
+    arm_bus.close()
+    err_ms = np.abs(np.asarray(errors, float)) / 1e6
+    result = {"bench": "camera-clock", "seconds": args.seconds, "state_hz": args.state_hz,
+              "samples": len(errors), "states": len(latencies),
+              "offset_error_ms_median": float(np.median(np.asarray(errors, float)) / 1e6),
+              "abs_offset_error_ms_p99": float(np.percentile(err_ms, 99)),
+              "abs_offset_error_ms_max": float(err_ms.max()),
+              "state_latency_ms_median": float(np.median(latencies) / 1e6),
+              "state_latency_ms_p99": float(np.percentile(latencies, 99) / 1e6),
+              "window_spread_ms_median": float(np.median(spreads) / 1e6)}
+    emit_json(result, args.json)
+    return 0
