@@ -16,7 +16,6 @@ into the host monotonic clock; a ``hardware_clock`` frame is stamped with its ho
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
 import time
@@ -26,7 +25,7 @@ import numpy as np
 
 from .base import CameraFrame, Intrinsics, host_ns
 from .config import RealsenseConfig
-from .errors import BackendUnavailableError
+from .errors import BackendUnavailableError, import_library
 
 log = logging.getLogger(__name__)
 
@@ -40,12 +39,7 @@ UDEV_FIX = ("install librealsense's udev rules (99-realsense-libusb.rules from "
 
 def import_rs() -> Any:
     """pyrealsense2, or BackendUnavailableError naming the fix."""
-    try:
-        return importlib.import_module("pyrealsense2")
-    except ImportError as exc:
-        raise BackendUnavailableError(
-            f"realsense camera needs pyrealsense2: pip install pyrealsense2 (or drs-scan[realsense]) ({exc})"
-        ) from exc
+    return import_library("pyrealsense2", "realsense camera", "pip install pyrealsense2 (or 'drs-scan[realsense]')")
 
 
 def connected_serials(rs: Any) -> list[str]:

@@ -7,7 +7,6 @@ frame by frame when robot_io wants one (``live`` false)."""
 
 from __future__ import annotations
 
-import importlib
 import logging
 import os
 import re
@@ -17,7 +16,7 @@ import numpy as np
 
 from .base import CameraFrame, Intrinsics, host_ns
 from .config import UvcConfig
-from .errors import BackendUnavailableError
+from .errors import BackendUnavailableError, import_library
 
 log = logging.getLogger(__name__)
 
@@ -26,12 +25,7 @@ _APIS = {"any": "CAP_ANY", "v4l2": "CAP_V4L2", "ffmpeg": "CAP_FFMPEG", "gstreame
 
 def import_cv2() -> Any:
     """OpenCV, or BackendUnavailableError naming the fix."""
-    try:
-        return importlib.import_module("cv2")
-    except ImportError as exc:
-        raise BackendUnavailableError(
-            f"uvc camera needs OpenCV: pip install opencv-python-headless (or drs-scan's base install) ({exc})"
-        ) from exc
+    return import_library("cv2", "uvc camera", "pip install opencv-python-headless (in drs-scan's base install)")
 
 
 def _device_index(device: str) -> int | None:
