@@ -212,3 +212,50 @@ def test_camera_only_robot_io_stamps_frames_on_the_robot_state_clock(twin_media)
     assert robot_ns <= img.stamp_ns < robot_ns + 1_000_000_000  # the robot clock, not the host's
     with pytest.raises(BackendUnavailableError, match="camera-only"):
         CameraNode(RobotIoConfig(backend="cameras"), FakeBus(hub), keys)
+
+
+def test_camera_only_robot_io_process_publishes_over_zenoh_on_the_arms_clock(twin_media):
+    """``python -m services.robot_io --set backend=cameras`` as its own process (the host a
+    camera's cable reaches): its frames come stamped on the RobotState clock another publishes."""
+    import subprocess
+    import threading
+
+    from common.bus import BusConfig, QoS, ZenohBus
+    from tests.conftest import free_port, wait_for
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys()
+    with ZenohBus(BusConfig(listen=[endpoint])) as bus:
+        frames = bus.subscribe(keys.camera_scene, 100)
+        infos = bus.subscribe(keys.camera_info("scene"), 10)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.robot_io", "--connect", endpoint, "--set", "backend=cameras",
+             "--set", "scene.source=uvc", "--set", f"scene.uvc.device={twin_media['mkv']}", "--set",
+             "scene.uvc.loop=true", "--set", "wrist.enabled=false"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        stop = threading.Event()
+        robot_base = 7_000_000_000
+
+        def arm() -> None:  # the arm's robot_io, as far as the camera host sees it: RobotState at 100 Hz
+            from services.robot_io.cameras import host_ns
+
+            t0, seq = host_ns(), 0
+            while not stop.wait(0.01):
+                bus.publish(keys.robot_state, RobotState(robot_base + host_ns() - t0, seq, [0.0] * 7, [0.0] * 7,
+                                                         [0.5, 0, 0.2], [0, 1, 0, 0], [0, 0, 0], [0, 0, 0], "idle"),
+                            QoS.DATA)
+                seq += 1
+
+        thread = threading.Thread(target=arm, daemon=True)
+        thread.start()
+        try:
+            first = wait_for(lambda: frames.recv(timeout_s=0.5), timeout_s=120.0, what="a frame of the camera process")
+            info_rx = wait_for(lambda: infos.recv(timeout_s=0.5), timeout_s=30.0, what="its CameraInfo")
+        finally:
+            stop.set()
+            thread.join(2.0)
+            proc.terminate()
+            out = proc.communicate(timeout=30)[0].decode(errors="replace")
+    img = decode(first.payload, Image)
+    assert img.stamp_ns >= robot_base and img.to_array().shape == (480, 640, 3), out[-2000:]
+    info = decode(info_rx.payload, CameraInfo)
+    assert info.backend == "uvc" and info.width == 640
