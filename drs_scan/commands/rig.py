@@ -67,7 +67,8 @@ def cmd_bench_camera_clock(args: argparse.Namespace) -> int:
     from common.rate import WallRate
     from common.schemas import RobotState
     from services.robot_io.cameras import ClockMap, host_ns
-    from drs_scan.launch import free_ports
+
+    from ..launch import free_ports
 
     k_ns = 123_456_789_000
     endpoint = f"tcp/127.0.0.1:{next(iter(free_ports().values()))}"
