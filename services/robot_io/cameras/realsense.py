@@ -4,7 +4,7 @@ pyrealsense2 is imported when the camera is opened; a missing library is a
 :class:`BackendUnavailableError` naming ``pip install pyrealsense2``, a missing device one
 naming the serial and the udev rules. The same code opens a device by serial number among the
 context's devices, whether a connected camera or a recording loaded into the context
-(``context.load_device``, played back not in real time); the tests record a
+(``context.load_device``, played back at its recorded pace into a deep frame queue); the tests record a
 ``rs.software_device`` with ``rs.recorder`` and play it back through this class. The stream's
 sensor is opened on the matching profile and delivers into a ``rs.frame_queue``.
 
@@ -62,8 +62,7 @@ class RealsenseCamera:
                 raise BackendUnavailableError(f"camera {name}: RealSense recording {cfg.bag_file!r} not found")
             loaded = self._ctx.load_device(cfg.bag_file)
             playback = loaded.as_playback()
-            playback.set_real_time(False)  # as fast as robot_io takes them, into a deep queue, in order
-            playback.set_status_changed_callback(lambda status: None)
+            playback.set_real_time(True)  # recorded pace, into a deep queue: fewer skipped frames than not
         self._device = self._find_device()
         self.serial = self._device.get_info(rs.camera_info.serial_number)
         kind, fmt, index = {"color": (rs.stream.color, rs.format.rgb8, 0),
