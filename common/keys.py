@@ -8,8 +8,9 @@ several systems can share one Zenoh network.
 | camera/wrist | robot_io → perception | Image (mono8) |
 | perception/features | perception → servo | Features |
 | perception/height | perception → servo | Height |
-| servo/target | CLI → servo | Target (msgpack or JSON) |
+| servo/target | CLI → servo | Target or AreaTarget (msgpack or JSON) |
 | servo/status | servo → all | ServoStatus |
+| servo/plan | servo → all | AreaPlan (an area scan's raster plan) |
 | robot/cmd/twist | servo → robot_io | Twist |
 | robot/estop | anyone → robot_io | EStop |
 | spectro/spectrum | spectro → all | Spectrum |
@@ -61,6 +62,10 @@ class Keys:
     @property
     def servo_status(self) -> str:
         return self._k("servo/status")
+
+    @property
+    def servo_plan(self) -> str:
+        return self._k("servo/plan")
 
     @property
     def twist(self) -> str:

@@ -13,6 +13,7 @@ checks both and the field types. Bump ``VERSION`` on any incompatible change.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -28,7 +29,34 @@ class Stage:
     DONE = "done"
     ABORTED = "aborted"
     RETRACT = "retract"
-    ALL = (IDLE, APPROACH, SCAN, DONE, ABORTED, RETRACT)
+    LIFT = "lift"  # an area scan lifting off between two of its passes (then approach again)
+    ALL = (IDLE, APPROACH, SCAN, DONE, ABORTED, RETRACT, LIFT)
+
+
+class Refusal(enum.StrEnum):
+    """Why servo refused a target (``ServoStatus.refusal``; ``reason`` has the details)."""
+
+    MALFORMED = "malformed"  # the payload does not decode (bad msgpack/JSON, wrong fields)
+    INVALID = "invalid"  # a line target's content is unacceptable (outside the image, too short, ...)
+    BUSY = "busy"  # a scan is active
+    NO_ROBOT = "no_robot"  # robot_io absent, e-stopped, protective-stopped or hand-held
+    BAD_POLYGON = "bad_polygon"  # fewer than 3 vertices, repeated or non-finite vertices
+    SELF_CROSSING = "self_crossing"  # the polygon's edges cross
+    OUTSIDE_IMAGE = "outside_image"  # a vertex outside the 640x480 scene image
+    OFF_SURFACE = "off_surface"  # a vertex's sight line does not meet the contact plane
+    TOO_SMALL = "too_small"  # no raster row of the minimum length fits
+    TOO_LARGE = "too_large"  # region too large or outside servo's workspace, or too many rows
+    BAD_SPACING = "bad_spacing"  # spacing_mm not finite or outside its limits
+    BAD_SPEED = "bad_speed"  # speed_mm_s not finite or outside its limits
+    BAD_ID = "bad_id"  # line_id / sample_id too long or not printable
+
+
+class RowDirection(enum.StrEnum):
+    """How an area scan orients its raster rows on the contact surface."""
+
+    VIEW = "view"  # along the scene camera's sight line on the surface: rows spaced across it, so
+    #              the spacing is least affected by the surface's relief (parallax)
+    LONG = "long"  # along the region's longest extent: fewest rows and turns
 
 
 class RobotMode:
@@ -183,11 +211,78 @@ class Target:
 
 
 @dataclass
+class AreaTarget:
+    """A region to raster-scan in contact, CLI → servo on ``keys.target`` (the same key as
+    :class:`Target`: servo dispatches on the schema name).
+
+    ``polygon_px``: the region's outline, ``[[u, v], ...]`` (>= 3 vertices, scene-image pixels,
+    not closed: the last vertex joins the first). ``spacing_mm``: the largest distance between
+    neighbouring raster rows on the contact surface (servo spreads the rows evenly, so the
+    plan's spacing is <= this). ``speed_mm_s``: the tip's speed along the rows and the segments
+    joining them. ``line_id`` names the area in status, spectra and recordings (rows are told
+    apart by ``ServoStatus.row``). ``sample_id``: the tissue (selects the mixer tuning, as for a
+    line). ``row_direction``: a :class:`RowDirection` value."""
+
+    SCHEMA: ClassVar[str] = "drs.AreaTarget"
+    VERSION: ClassVar[int] = 1
+    polygon_px: list[list[float]]
+    spacing_mm: float = 2.0
+    speed_mm_s: float = 5.0
+    line_id: str = ""
+    sample_id: str = ""
+    row_direction: str = RowDirection.VIEW.value
+
+
+@dataclass
+class AreaPlan:
+    """servo's raster plan of an accepted :class:`AreaTarget`, servo → all on ``keys.servo_plan``
+    (published when the target is accepted and again when servo re-plans at touch-down on the
+    measured contact height; also in the ``servo/cmd/status`` reply under ``"plan"``).
+
+    The plan is a list of *passes*; each pass is scanned in contact without lifting: a pixel
+    polyline ``passes_px[p] = [u0, v0, u1, v1, ...]`` in scan order (its segments alternate raster
+    rows and the short segments joining them along the region's boundary) and the same
+    polyline on the contact plane in the world frame, ``passes_xy_m[p] = [x0, y0, x1, y1, ...]``
+    (m, at ``surface_z_m``). ``segment_rows[p][i]`` is the raster row of segment ``i`` (from
+    vertex i to i+1) of pass ``p``, or -1 for a joining segment. Between passes servo lifts
+    (stage ``lift``) and approaches the next pass's start. Rows are numbered 0..rows-1 across
+    the region in scan order. ``polygon_xy_m``: the region on the contact plane (world, m);
+    ``area_mm2`` its area; ``spacing_mm``: the spacing actually planned (<= the target's)."""
+
+    SCHEMA: ClassVar[str] = "drs.AreaPlan"
+    VERSION: ClassVar[int] = 1
+    stamp_ns: int
+    seq: int
+    line_id: str
+    sample_id: str
+    polygon_px: list[list[float]]
+    polygon_xy_m: list[list[float]]
+    surface_z_m: float
+    spacing_mm: float
+    speed_mm_s: float
+    rows: int
+    area_mm2: float
+    path_mm: float
+    passes_px: list[list[float]]
+    passes_xy_m: list[list[float]]
+    segment_rows: list[list[int]]
+    row_direction: str = RowDirection.VIEW.value
+
+
+@dataclass
 class ServoStatus:
-    """Servo's stage and errors at >= 10 Hz. ``reason`` explains an abort or a rejected target."""
+    """Servo's stage and errors at >= 10 Hz. ``reason`` explains an abort or a rejected target;
+    ``refusal`` is the :class:`Refusal` value of the last refused target ("" if none since the
+    last accepted one).
+
+    Area scans (``rows > 0``): ``row`` is the raster row being scanned (0-based; -1 on a joining
+    segment, in approach, lift and retract), ``rows`` the plan's number of rows, ``pass_index``
+    / ``passes`` the same for passes (-1 / 0 for a line), ``area_done`` the fraction of the plan's
+    row length scanned (0..1), ``plan_seq`` the ``seq`` of the :class:`AreaPlan` in force (-1
+    for a line). ``progress`` is the fraction of the current segment (line: of the line)."""
 
     SCHEMA: ClassVar[str] = "drs.ServoStatus"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     stamp_ns: int
     seq: int
     stage: str
@@ -198,6 +293,13 @@ class ServoStatus:
     beta: float = 1.0
     progress: float = 0.0
     rejected: int = 0
+    refusal: str = ""
+    row: int = -1
+    rows: int = 0
+    pass_index: int = -1
+    passes: int = 0
+    area_done: float = 0.0
+    plan_seq: int = -1
 
 
 @dataclass
@@ -293,6 +395,8 @@ MESSAGE_TYPES: tuple[type, ...] = (
     Features,
     Height,
     Target,
+    AreaTarget,
+    AreaPlan,
     ServoStatus,
     EStop,
     Spectrum,
