@@ -106,6 +106,19 @@ targets:
   min_speed_mm_s: 0.5
   max_speed_mm_s: 20.0
   max_id_len: 64
+area:
+  min_spacing_mm: 0.5
+  max_spacing_mm: 10.0
+  min_row_mm: 3.0
+  min_piece_mm: 0.5
+  max_area_mm2: 2500.0
+  max_extent_mm: 80.0
+  max_rows: 200
+  max_join_mm: 20.0
+  workspace_min_xy_m: [0.3, -0.4]
+  workspace_max_xy_m: [0.9, 0.4]
+  surface_z_m: 0.07
+  lift_mm: 5.0
 twist_hz: 30.0
 status_hz: 10.0
 poll_s: 0.005

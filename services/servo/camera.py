@@ -13,10 +13,14 @@ real system also has (the robot's tip position from its kinematics and the detec
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.errors import CalibrationError
+
+if TYPE_CHECKING:
+    from .config import CameraConfig
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,12 @@ class PinholeCamera:
     def projection_matrix(self) -> np.ndarray:
         """The 3×4 matrix ``K [R | t]``."""
         return self.K @ np.hstack([self.R, self.t[:, None]])
+
+
+def configured_camera(c: CameraConfig) -> PinholeCamera:
+    """The pinhole camera a :class:`~services.servo.config.CameraConfig` describes."""
+    return PinholeCamera.look_at(fx_px=c.fx_px, fy_px=c.fy_px, cx_px=c.cx_px, cy_px=c.cy_px,
+                                 position_m=np.array(c.position_m, float), target_m=np.array(c.look_at_m, float))
 
 
 def calibrate_dlt(points_m: np.ndarray, pixels: np.ndarray) -> PinholeCamera:

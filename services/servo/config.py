@@ -232,6 +232,26 @@ class TargetLimits:
 
 
 @dataclass
+class AreaConfig:
+    """Area targets (``services.servo.area``): limits of a region and its raster, and how servo
+    executes it. The contact plane's height is taken at the target's arrival from the robot's
+    tip z less perception's height (the tissue below the tip), else ``surface_z_m``."""
+
+    min_spacing_mm: float = 0.5
+    max_spacing_mm: float = 10.0
+    min_row_mm: float = 3.0  # refused as too small when no raster row is this long
+    min_piece_mm: float = 0.5  # row pieces shorter than this (at a pointed end) are not scanned
+    max_area_mm2: float = 2500.0
+    max_extent_mm: float = 80.0
+    max_rows: int = 200
+    max_join_mm: float = 20.0  # longest in-contact join between two rows; beyond it servo lifts
+    workspace_min_xy_m: list[float] = field(default_factory=lambda: [0.30, -0.40])
+    workspace_max_xy_m: list[float] = field(default_factory=lambda: [0.90, 0.40])
+    surface_z_m: float = 0.07  # contact plane when no height measurement is at hand (world z, m)
+    lift_mm: float = 5.0  # lift between two passes of a region
+
+
+@dataclass
 class ServoConfig:
     """Everything the servo service needs."""
 
@@ -242,6 +262,7 @@ class ServoConfig:
     stages: StageConfig = field(default_factory=StageConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     targets: TargetLimits = field(default_factory=TargetLimits)
+    area: AreaConfig = field(default_factory=AreaConfig)
     twist_hz: float = 30.0  # minimum twist rate while active (robot time); features drive it
     status_hz: float = 10.0  # minimum status rate (robot time and wall time)
     poll_s: float = 0.005  # wall-time wait for the next features before servicing other inputs

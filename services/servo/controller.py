@@ -7,6 +7,14 @@ Stages (``common.schemas.Stage``)::
       any active stage ──problem──► retract ──► aborted     (or straight to aborted when the
                                                              robot cannot move: e-stop, robot lost)
 
+An area target (:class:`~common.schemas.AreaTarget`) is planned into passes of segments
+(:mod:`services.servo.area`); servo approaches the first segment's start once, scans each
+segment as a line and slides on to the next one in contact, and between passes lifts
+(``lift``, by ``area.lift_mm``) and approaches the next pass's start::
+
+    idle ──area──► approach ──► scan (segment ──► segment ...) ──end of pass──► lift ──► approach ...
+                                   ──end of the last pass──► retract ──► done
+
 ``retract`` (move straight up by ``retract_mm``) runs after a finished scan and after an abort;
 its status ``reason`` says why, and the terminal ``done``/``aborted`` is held (with the reason)
 until the next target, so a late observer still sees the outcome.
@@ -29,12 +37,27 @@ import numpy as np
 
 from common.clock import RobotClock, age_s, ns_to_s, s_to_ns
 from common.errors import DrsError
-from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
+from common.schemas import (
+    AreaPlan,
+    AreaTarget,
+    EStop,
+    Features,
+    Height,
+    Refusal,
+    RobotMode,
+    RobotState,
+    ServoStatus,
+    Stage,
+    Target,
+)
 
+from .area import check_area, plan_raster, to_plan
+from .camera import PinholeCamera, configured_camera
 from .config import SampleTuning, ServoConfig
 from .ibvs import Ibvs, feature_error, feedforward, surface_inverse, tip_weight
 from .jacobian import InverseJacobian
 from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
+from .raster import AreaRun
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +70,7 @@ ROBOT_GONE = (NO_ROBOT, ROBOT_TOKEN_GONE, ROBOT_LOST, ROBOT_CLOCK_RESTARTED)
 the line failed for want of a robot, not through anything servo did (``drs eval`` runs such a
 trial again once the system is whole)."""
 
-ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
+ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT, Stage.LIFT)
 Z_HISTORY_LEN = 600  # robot states kept for carrying the height forward (3 s at 200 Hz)
 ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
 
@@ -97,8 +120,13 @@ class ServoController:
     world), or None when servo must not command (idle, terminal, robot lost)."""
 
     def __init__(self, cfg: ServoConfig, estimator: InverseJacobian,
-                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+                 wall_clock: Callable[[], float] = time.monotonic, camera: PinholeCamera | None = None) -> None:
         self.cfg = cfg
+        self.camera = camera or configured_camera(cfg.jacobian.camera)  # maps area targets onto the tissue
+        self.area: AreaRun | None = None
+        self.refusal = ""  # Refusal value of the last refused target ("" since an accepted one)
+        self.refused_for = Refusal.BUSY  # why submit_target/submit_area refused last
+        self.plan_seq = -1
         self.estimator = estimator
         self.wall_clock = wall_clock
         self.clock = RobotClock()
@@ -205,18 +233,78 @@ class ServoController:
     def submit_target(self, t: Target) -> str | None:
         """Start a validated target. Returns None if accepted, else the reason it was refused
         (busy, robot not available); the caller counts and reports refusals."""
-        if self.stage not in ACCEPTING:
-            return f"busy with line {self.line.line_id if self.line else ''!r} ({self.stage})"
-        problem = self._robot_problem() or self._robot_mode_problem()
+        problem = self._admission()
         if problem:
             return problem
         self.line = Line(np.asarray(t.start_px, float), np.asarray(t.end_px, float), t.speed_mm_s,
                          t.line_id, t.sample_id)
+        self.area = None
+        self._start()
+        return None
+
+    def submit_area(self, t: AreaTarget) -> tuple[str | None, AreaPlan | None]:
+        """Plan and start an area target. Returns ``(None, plan)`` if accepted, else ``(reason,
+        None)`` (busy, robot not available); a region that cannot be planned raises
+        :class:`~services.servo.area.AreaRejected` (its ``refusal`` says why). The contact plane
+        is at the tip's z less perception's height now (the tissue under the tip), else at
+        ``area.surface_z_m``."""
+        problem = self._admission()
+        if problem:
+            return problem, None
+        poly = check_area(t, self.cfg.targets, self.cfg.area)
+        z = self.cfg.area.surface_z_m
+        if self.height is not None and self.robot is not None and len(self.robot.tip_pos_m) >= 3:
+            z = float(self.robot.tip_pos_m[2]) - self.height_now_mm() / 1000.0
+        raster = plan_raster(poly, self.camera, z, t.spacing_mm, t.row_direction, self.cfg.area)
+        self.plan_seq += 1
+        plan = to_plan(t, raster, self.camera, stamp_ns=self.now_ns(), seq=self.plan_seq)
+        self.area = AreaRun(t, raster, plan)
+        self._area_line()
+        self._start()
+        return None, plan
+
+    def _admission(self) -> str | None:
+        """Why no target can start now (busy, robot not available; kind in ``refused_for``)."""
+        self.refused_for = Refusal.BUSY
+        if self.stage not in ACCEPTING:
+            return f"busy with line {self.line.line_id if self.line else ''!r} ({self.stage})"
+        self.refused_for = Refusal.NO_ROBOT
+        return self._robot_problem() or self._robot_mode_problem()
+
+    def _start(self) -> None:
         self.features = None  # only features newer than the target count
         self._scan = ScanState()
         self.notice = ""
+        self.refusal = ""
         self._set_stage(Stage.APPROACH, "")
-        return None
+
+    def _area_line(self) -> None:
+        """Make the area's current segment the active line."""
+        assert self.area is not None
+        a, b = self.area.segment_px()
+        t = self.area.target
+        self.line = Line(np.asarray(a, float), np.asarray(b, float), t.speed_mm_s, t.line_id, t.sample_id)
+
+    def _next_segment(self) -> None:
+        """Slide on to the pass's next segment in contact (the speed loop carries on)."""
+        assert self.area is not None
+        self.area.next_segment()
+        self._area_line()
+        sc = self._scan
+        sc.sigma_px, sc.end_since_ns, sc.at_end_since_ns, sc.off_line_since_ns = 0.0, None, None, None
+        sc.advanced_ns, sc.advanced_px = self.now_ns(), 0.0
+
+    def _end_of_line(self, reason: str) -> None:
+        """The line (or the area's pass) is scanned: lift to the next pass, or retract and finish."""
+        if self.area is not None and self.area.has_next_pass():
+            self.area.next_pass()
+            self._area_line()
+            self._set_stage(Stage.LIFT, f"pass {self.area.pass_index} of {self.area.passes} next")
+            return
+        if self.area is not None:
+            self.area.finish()
+            reason = f"area scan complete ({self.area.raster.rows} rows)" + reason.removeprefix("scan complete")
+        self._finish(reason)
 
     # ------------------------------------------------------------------ helpers
 
@@ -244,7 +332,7 @@ class ServoController:
         self._prev_feat_ns = None
         if stage == Stage.SCAN:
             self._scan = ScanState()
-        if stage == Stage.RETRACT:
+        if stage in (Stage.RETRACT, Stage.LIFT):
             self._retract_z0 = float(self.robot.tip_pos_m[2]) if self.robot else None
 
     def abort(self, reason: str, retract: bool = True) -> None:
@@ -253,7 +341,7 @@ class ServoController:
             return
         log.warning("aborting line %s: %s", self.line.line_id if self.line else "", reason)
         self._outcome = Stage.ABORTED
-        if retract and self.stage != Stage.RETRACT and self.robot is not None:
+        if retract and self.stage not in (Stage.RETRACT, Stage.LIFT) and self.robot is not None:
             self._set_stage(Stage.RETRACT, reason)
         else:
             self._set_stage(Stage.ABORTED, reason)
@@ -310,7 +398,7 @@ class ServoController:
         if problem:
             self.abort(problem, retract=False)
             return None, False
-        if self.stage == Stage.RETRACT:
+        if self.stage in (Stage.RETRACT, Stage.LIFT):
             return self._retract(), True
         safety = self.cfg.safety
         age, what = self._input_age_s()
@@ -500,15 +588,19 @@ class ServoController:
         if sc.end_since_ns is None and age_s(now, sc.advanced_ns) > c.scan_stall_s:
             self.abort(f"scan stalled for {age_s(now, sc.advanced_ns):.1f} s (tip not following)")
             return
+        if self.area is not None and not self.area.last_in_pass():
+            if sc.sigma_px >= self.line.length_px:  # a corner of the pass: slide on in contact
+                self._next_segment()
+            return
         if self._at_line_end(now):
-            self._finish("scan complete")
+            self._end_of_line("scan complete")
             return
         if sc.sigma_px >= self.line.length_px:
             end_err = float(np.linalg.norm(self._mean_feature() - self.line.end))
             if sc.end_since_ns is None:
                 sc.end_since_ns = now
             if age_s(now, sc.end_since_ns) > c.end_timeout_s:
-                self._finish(f"scan complete (end error {end_err:.1f} px)")
+                self._end_of_line(f"scan complete (end error {end_err:.1f} px)")
 
     def _mean_feature(self) -> np.ndarray:
         """Mean of the tip and the light centre (px): what the scan's progress follows."""
@@ -534,9 +626,14 @@ class ServoController:
         c = self.cfg.stages
         rs, z0 = self.robot, self._retract_z0
         done = True
+        rise_mm = self.cfg.area.lift_mm if self.stage == Stage.LIFT else c.retract_mm
         if rs is not None and z0 is not None:
             risen = (float(rs.tip_pos_m[2]) - z0) * 1000.0
-            done = risen >= c.retract_mm or age_s(self.now_ns(), self._stage_since_ns) > c.retract_timeout_s
+            done = risen >= rise_mm or age_s(self.now_ns(), self._stage_since_ns) > c.retract_timeout_s
+        if done and self.stage == Stage.LIFT:
+            self._set_stage(Stage.APPROACH, "")
+            self._scan = ScanState()
+            return None
         if done:
             self._set_stage(self._outcome, self.reason)
             return None
@@ -555,13 +652,21 @@ class ServoController:
         return float(self._scan.sigma_px / self.line.length_px) if self.line else 0.0
 
     def status(self, seq: int) -> ServoStatus:
-        """The status message of this instant."""
-        return ServoStatus(
+        """The status message of this instant (with the area's progress during an area scan)."""
+        st = ServoStatus(
             stamp_ns=self.now_ns(), seq=seq, stage=self.stage,
             line_id=self.line.line_id if self.line else "", reason=self.reason or self.notice,
             error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
-            beta=float(self._beta), progress=self.progress(), rejected=self.rejected,
+            beta=float(self._beta), progress=self.progress(), rejected=self.rejected, refusal=self.refusal,
         )
+        a = self.area
+        if a is not None:
+            scanning = self.stage == Stage.SCAN
+            st.row = a.current_row() if scanning else -1
+            st.rows, st.passes, st.pass_index = a.raster.rows, a.passes, a.pass_index
+            st.area_done = a.area_done(self.progress() if scanning else 0.0)
+            st.plan_seq = a.plan.seq
+        return st
 
 
 def _z_at(history: collections.deque[tuple[int, float]], stamp_ns: int) -> float | None:

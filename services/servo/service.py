@@ -3,8 +3,9 @@
 Subscribes ``keys.features``, ``keys.height``, ``keys.robot_state``, ``keys.target``,
 ``keys.estop``; watches robot_io's liveliness; publishes ``Twist`` on ``keys.twist``
 (``QoS.CONTROL``, a fresh command whenever new features arrive and at least ``twist_hz`` of robot
-time while active) and ``ServoStatus`` on ``keys.servo_status`` (at every stage change and at least
-``status_hz`` of robot time and of wall time); answers ``keys.servo_cmd("status")``; declares
+time while active), ``ServoStatus`` on ``keys.servo_status`` (at every stage change and at least
+``status_hz`` of robot time and of wall time) and an accepted area target's ``AreaPlan`` on
+``keys.servo_plan``; answers ``keys.servo_cmd("status")``; declares
 ``keys.alive("servo")``. Malformed input is logged and counted, never fatal.
 """
 
@@ -23,15 +24,28 @@ from common.clock import NS_PER_S
 from common.codec import DecodeCounter, to_jsonable
 from common.errors import ConfigError, DecodeError, ValidationError
 from common.keys import Keys
-from common.schemas import EStop, Features, Height, Reply, RobotState, ServoStatus, Stage, Twist
+from common.schemas import (
+    AreaPlan,
+    AreaTarget,
+    EStop,
+    Features,
+    Height,
+    Refusal,
+    Reply,
+    RobotState,
+    ServoStatus,
+    Stage,
+    Twist,
+)
 from common.service import stop_event_on_signals
 
-from .camera import PinholeCamera
+from .area import AreaRejected
+from .camera import configured_camera
 from .config import JacobianConfig, ServoConfig
 from .controller import ACTIVE, ServoController
 from .jacobian import InverseJacobian, load_estimator
 from .jacobian.analytic import AnalyticJacobian
-from .target import parse_target, validate_target
+from .target import parse_any, validate_target
 
 log = logging.getLogger(__name__)
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -41,8 +55,7 @@ def configured_camera_estimator(cfg: JacobianConfig) -> AnalyticJacobian:
     """The analytic estimator on the camera given in the configuration."""
     c = cfg.camera
     pos, at = np.array(c.position_m, float), np.array(c.look_at_m, float)
-    cam = PinholeCamera.look_at(fx_px=c.fx_px, fy_px=c.fy_px, cx_px=c.cx_px, cy_px=c.cy_px,
-                                position_m=pos, target_m=at)
+    cam = configured_camera(c)
     depth = c.depth_m if c.depth_m > 0 else float(np.linalg.norm(at - pos))
     return AnalyticJacobian(cam, depth, cfg.light_model)
 
@@ -98,6 +111,7 @@ class ServoService:
         self.last_status: ServoStatus | None = None
         self._auto_ids = 0
         self._rejected_in_pass = False
+        self.plan: AreaPlan | None = None  # the last accepted area's plan
 
     # ------------------------------------------------------------------ loop
 
@@ -142,27 +156,48 @@ class ServoService:
     def _on_target(self, key: str, payload: bytes) -> None:
         ctl = self.controller
         try:
-            t = parse_target(payload)
+            t = parse_any(payload)
         except DecodeError as exc:
-            self._reject(key, "?", str(exc))
+            self._reject(key, "?", str(exc), Refusal.MALFORMED)
+            return
+        if isinstance(t, AreaTarget):
+            self._on_area(key, t)
             return
         try:
             validate_target(t, self.cfg.targets)
         except ValidationError as exc:
-            self._reject(key, t.line_id or "?", str(exc))
+            self._reject(key, t.line_id or "?", str(exc), Refusal.INVALID)
             return
-        if not t.line_id:
-            self._auto_ids += 1
-            t.line_id = f"line-{self._auto_ids}"
+        t.line_id = t.line_id or self._auto_id("line")
         refusal = ctl.submit_target(t)
         if refusal:
-            self._reject(key, t.line_id, refusal)
+            self._reject(key, t.line_id, refusal, ctl.refused_for)
         else:
             log.info("target %s accepted: %s -> %s at %.1f mm/s", t.line_id, t.start_px, t.end_px, t.speed_mm_s)
 
-    def _reject(self, key: str, line_id: str, why: str) -> None:
+    def _auto_id(self, kind: str) -> str:
+        self._auto_ids += 1
+        return f"{kind}-{self._auto_ids}"
+
+    def _on_area(self, key: str, t: AreaTarget) -> None:
+        t.line_id = t.line_id or self._auto_id("area")
+        try:
+            refusal, plan = self.controller.submit_area(t)
+        except AreaRejected as exc:
+            self._reject(key, t.line_id, str(exc), exc.refusal)
+            return
+        if refusal or plan is None:
+            self._reject(key, t.line_id, refusal or "not planned", self.controller.refused_for)
+            return
+        log.info("area %s accepted: %d rows in %d passes at %.2f mm spacing, %.0f mm², %.0f mm of path",
+                 t.line_id, plan.rows, len(plan.passes_px), plan.spacing_mm, plan.area_mm2, plan.path_mm)
+        self.bus.publish(self.keys.servo_plan, plan, QoS.DATA)
+        self.plan = plan
+
+    def _reject(self, key: str, line_id: str, why: str, refusal: Refusal) -> None:
         ctl = self.controller
         ctl.rejected += 1
+        ctl.refusal = refusal.value
         ctl.notice = f"target {line_id!r} rejected: {why}"
         self.decoder.reject(key, why)
         self._rejected_in_pass = True  # one status per pass says so (a flood must not stall control)
@@ -221,6 +256,7 @@ class ServoService:
             "implausible_stamps": ctl.implausible,
             "active": ctl.stage in ACTIVE,
             "stage_terminal": ctl.stage in (Stage.DONE, Stage.ABORTED),
+            "plan": to_jsonable(self.plan) if self.plan is not None and ctl.area is not None else None,
         }
 
     def close(self) -> None:

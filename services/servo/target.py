@@ -1,4 +1,6 @@
-"""Target lines on ``keys.target``: parsing (msgpack or JSON, long or short form) and validation.
+"""Targets on ``keys.target``: parsing (msgpack or JSON, long or short form) and validation of
+lines; area targets (:class:`~common.schemas.AreaTarget`) share the key and are told apart by
+their schema name (:func:`parse_any`; their content checks are in :mod:`services.servo.area`).
 
 Accepted payloads:
 - a msgpack :class:`~common.schemas.Target` (as ``drs line`` and ``zenoh put --encoder drs`` send);
@@ -19,11 +21,36 @@ from typing import Any
 
 from common import codec
 from common.errors import DecodeError, ValidationError
-from common.schemas import Target
+from common.schemas import AreaTarget, Target
 
 from .config import IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, TargetLimits
 
 SHORT_ALIASES = {"start": "start_px", "end": "end_px", "id": "line_id"}
+AREA_ALIASES = {"polygon": "polygon_px", "id": "line_id", "tissue": "sample_id"}
+
+
+def parse_any(payload: bytes | bytearray | memoryview | str) -> Target | AreaTarget:
+    """Decode a line or an area target: msgpack by its schema name; JSON as an area when it
+    says ``"_schema": "drs.AreaTarget"`` or has a ``polygon``/``polygon_px`` field (short form:
+    ``polygon``, ``id``, ``tissue``), else as a line (:func:`parse_target`)."""
+    raw = payload.encode("utf-8") if isinstance(payload, str) else bytes(payload)
+    text = raw.strip()
+    if not text:
+        raise DecodeError("empty target payload")
+    if not text.startswith(b"{"):
+        msg = codec.decode(raw)
+        if not isinstance(msg, Target | AreaTarget):
+            raise DecodeError(f"expected {Target.SCHEMA} or {AreaTarget.SCHEMA}, got {type(msg).__name__}")
+        return msg
+    try:
+        body = json.loads(text.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DecodeError(f"invalid JSON: {exc}") from exc
+    if not isinstance(body, dict):
+        raise DecodeError("JSON target must be an object")
+    if body.get("_schema") == AreaTarget.SCHEMA or "polygon" in body or "polygon_px" in body:
+        return codec.from_fields(AreaTarget, _aliased(body, AreaTarget.SCHEMA, AREA_ALIASES))
+    return codec.from_fields(Target, _long_form(body))
 
 
 def parse_target(payload: bytes | bytearray | memoryview | str) -> Target:
@@ -44,12 +71,16 @@ def parse_target(payload: bytes | bytearray | memoryview | str) -> Target:
 
 
 def _long_form(body: dict[str, Any]) -> dict[str, Any]:
+    return _aliased(body, Target.SCHEMA, SHORT_ALIASES)
+
+
+def _aliased(body: dict[str, Any], expected: str, aliases: dict[str, str]) -> dict[str, Any]:
     out = dict(body)
-    schema = out.pop("_schema", Target.SCHEMA)
+    schema = out.pop("_schema", expected)
     out.pop("_v", None)
-    if schema != Target.SCHEMA:
-        raise DecodeError(f"expected {Target.SCHEMA}, got {schema}")
-    for short, long in SHORT_ALIASES.items():
+    if schema != expected:
+        raise DecodeError(f"expected {expected}, got {schema}")
+    for short, long in aliases.items():
         if short in out:
             if long in out:
                 raise DecodeError(f"both {short!r} and {long!r} given")
