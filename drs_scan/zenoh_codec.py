@@ -2,16 +2,19 @@
 pyproject.toml under the entry points ``zenoh_cli.codecs.encoders``/``decoders`` as ``drs``::
 
     zenoh put --encoder drs -k drs/servo/target -v '{"start": [300, 240], "end": [380, 240], "speed_mm_s": 5}'
+    zenoh put --encoder drs -k drs/servo/target -v '{"polygon": [[380, 220], [400, 220], [400, 235]], "spacing_mm": 2}'
     zenoh put --encoder drs -k drs/robot/estop -v '{"engage": true, "reason": "test"}'
     zenoh get --encoder drs --decoder drs -s drs/robot/cmd/status -v '{}'
     zenoh subscribe --decoder drs -k 'drs/**'
 
 ``encode(key, value)`` turns JSON text into the msgpack message that belongs on ``key`` (the
 message type comes from the key, or from a ``"_schema"`` field); targets also take the short
-form (``start``/``end``/``id``). Command keys (``.../cmd/<name>``) take the request's ``args``
-as the JSON object (or a full ``{"command", "args"}``). ``decode(key, payload)`` prints any drs
-message as one JSON line, with images and long arrays summarised; a payload that is not a drs
-message is shown as JSON text if it is, else as its size and the reason.
+form (``start``/``end``/``id``), and on the target key a ``polygon`` (or ``"_schema":
+"drs.AreaTarget"``) makes an area target (short form ``polygon``/``id``/``tissue``). Command
+keys (``.../cmd/<name>``) take the request's ``args`` as the JSON object (or a full
+``{"command", "args"}``). ``decode(key, payload)`` prints any drs message as one JSON line,
+with images and long arrays summarised; a payload that is not a drs message is shown as JSON
+text if it is, else as its size and the reason.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from common import codec
 from common.errors import DecodeError, EncodeError
 from common.schemas import (
     MESSAGE_TYPES,
+    AreaPlan,
     EStop,
     Features,
     Height,
@@ -46,6 +50,7 @@ KEY_TYPES: dict[str, type] = {
     "perception/height": Height,
     "servo/target": Target,
     "servo/status": ServoStatus,
+    "servo/plan": AreaPlan,
     "robot/cmd/twist": Twist,
     "robot/estop": EStop,
     "spectro/spectrum": Spectrum,
@@ -78,10 +83,10 @@ def encode(key: str, value: str) -> bytes:
     """JSON text → the drs msgpack message for ``key`` (raises EncodeError with the reason)."""
     key, text = str(key), value.strip()
     if _suffix_type(key) is Target:
-        from services.servo.target import parse_target
+        from services.servo.target import parse_any
 
         try:
-            return codec.encode(parse_target(text))
+            return codec.encode(parse_any(text))
         except DecodeError as exc:
             raise EncodeError(f"{key}: {exc}") from exc
     try:

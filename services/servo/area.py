@@ -352,8 +352,8 @@ def _end(p: _Piece, b_rows: np.ndarray, side: int) -> np.ndarray:
     return np.array([p.a0 if side == 0 else p.a1, float(b_rows[p.row])])
 
 
-def _drop_short(pts: np.ndarray, rows: list[int], min_m: float = 1e-4) -> tuple[np.ndarray, list[int]]:
-    """Merge joining segments shorter than ``min_m`` into their neighbours (rows are kept)."""
+def _drop_short(pts: np.ndarray, rows: list[int], min_m: float = 1e-6) -> tuple[np.ndarray, list[int]]:
+    """Drop joining segments of (nearly) no length (rows are kept)."""
     keep_pts, keep_rows = [pts[0]], []
     for q, r in zip(pts[1:], rows, strict=True):
         if r < 0 and float(np.linalg.norm(q - keep_pts[-1])) < min_m:

@@ -12,7 +12,7 @@ import numpy as np
 
 from common.clock import ns_to_s
 from common.errors import ValidationError
-from common.schemas import Features, Height, RobotState, Stage, Target
+from common.schemas import AreaTarget, Features, Height, RobotState, Stage, Target
 
 from .controller import ServoController
 from .plant import FakePlant
@@ -47,15 +47,19 @@ def deliver(controller: ServoController, msg: object) -> None:
         controller.observe_height(msg)
 
 
-def run(controller: ServoController, plant: FakePlant, target: Target | None, max_s: float,
+def run(controller: ServoController, plant: FakePlant, target: Target | AreaTarget | None, max_s: float,
         settle_s: float = 0.1) -> Trace:
-    """Let the plant settle, submit ``target``, then run until the controller is idle/terminal
-    or ``max_s`` of plant time has passed."""
+    """Let the plant settle, submit ``target`` (a line or an area), then run until the controller
+    is idle/terminal or ``max_s`` of plant time has passed."""
     trace = Trace()
     t_end = plant.t_ns + int(settle_s * 1e9)
     while plant.t_ns < t_end:
         _step(controller, plant, trace, record=False)
-    if target is not None:
+    if isinstance(target, AreaTarget):
+        reason, _plan = controller.submit_area(target)
+        if reason:
+            raise ValidationError(f"target refused: {reason}")
+    elif target is not None:
         reason = controller.submit_target(target)
         if reason:
             raise ValidationError(f"target refused: {reason}")

@@ -73,6 +73,7 @@ trial again once the system is whole)."""
 ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT, Stage.LIFT)
 Z_HISTORY_LEN = 600  # robot states kept for carrying the height forward (3 s at 200 Hz)
 ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
+MIN_SEGMENT_PX = 0.5  # an area's segments shorter than this in the image are passed over
 
 
 @dataclass
@@ -290,6 +291,9 @@ class ServoController:
         assert self.area is not None
         self.area.next_segment()
         self._area_line()
+        while self.line is not None and self.line.length_px < MIN_SEGMENT_PX and not self.area.last_in_pass():
+            self.area.next_segment()  # a corner's sub-pixel step: nothing to servo along
+            self._area_line()
         sc = self._scan
         sc.sigma_px, sc.end_since_ns, sc.at_end_since_ns, sc.off_line_since_ns = 0.0, None, None, None
         sc.advanced_ns, sc.advanced_px = self.now_ns(), 0.0
