@@ -1,64 +1,27 @@
-"""Closed loop on the MuJoCo twin over real Zenoh on loopback: robot_io (the real service on the
-twin, cameras off), the oracle perception and servo (the shipped GMM-LLS model, default config),
-each in its own thread and Zenoh session, and the trial runner as the user. One short approach +
-scan must reach ``done`` with the seed-style figures within bounds (scored with truth)."""
+"""Closed loop on the MuJoCo twin over real Zenoh on loopback (:mod:`tests.integration.twin_rig`:
+robot_io on the twin, the oracle perception and servo in threads), the trial runner as the user.
+One short approach + scan must reach ``done`` with the seed-style figures within bounds (scored
+with truth)."""
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
-from common.bus import BusConfig, ZenohBus
-from common.keys import Keys
 from drs_scan.client import SystemClient
-from drs_scan.oracle import OracleConfig
-from drs_scan.oracle import bootstrap as oracle_bootstrap
 from drs_scan.trials import TrialConfig, run_trials
-from services.robot_io.config import RobotIoConfig
-from services.robot_io.service import bootstrap as robot_bootstrap
 from services.servo.config import ServoConfig
-from services.servo.service import bootstrap as servo_bootstrap
-from tests.conftest import free_port, wait_for
+from tests.integration.twin_rig import twin_system
 
 pytestmark = pytest.mark.integration
 
 
 @pytest.fixture
 def system() -> Iterator[SystemClient]:
-    from services.robot_io.sim import make_twin
-
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    keys = Keys(f"drstwin{port}")
-    cfg = RobotIoConfig(real_time_factor=1.0)
-    cfg.scene.enabled = cfg.wrist.enabled = False
-    stop = threading.Event()
-    with ZenohBus(BusConfig(listen=[endpoint])) as robot_bus, ZenohBus(BusConfig(connect=[endpoint])) as servo_bus, \
-            ZenohBus(BusConfig(connect=[endpoint])) as oracle_bus, ZenohBus(BusConfig(connect=[endpoint])) as user:
-        robot = robot_bootstrap(cfg, bus=robot_bus, twin=make_twin(render_threads=False), keys=keys)
-        servo = servo_bootstrap(ServoConfig(), bus=servo_bus, keys=keys)
-        assert servo.controller.estimator.method == "gmm-lls"  # the shipped model loaded
-        oracle = oracle_bootstrap(OracleConfig(pixel_noise_px=0.5, height_noise_mm=0.05, latency_s=0.04),
-                                  bus=oracle_bus, keys=keys)
-        threads = [threading.Thread(target=servo.run, args=(stop,), daemon=True),
-                   threading.Thread(target=oracle.run, args=(stop,), daemon=True)]
-        robot.start()
-        for t in threads:
-            t.start()
-        try:
-            watch = user.watch_liveliness(f"{keys.prefix}/alive/*")
-            wait_for(lambda: len(watch.alive_keys()) == 3, 30.0, what="robot_io, servo and oracle tokens")
-            yield SystemClient(user, keys)
-        finally:
-            stop.set()
-            for t in threads:
-                t.join(timeout=10)
-            robot.close()
-            servo.close()
-            oracle.close()
+    with twin_system() as (client, _twin):
+        yield client
 
 
 def test_a_short_scan_on_the_twin_reaches_done_within_the_figures(system: SystemClient) -> None:
