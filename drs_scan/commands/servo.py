@@ -89,14 +89,18 @@ def wait_outcome(status_inbox: Any, line_id: str, timeout_s: float) -> dict[str,
             continue
         last = st
         if f"target {line_id!r} rejected" in st.reason:
-            return {"outcome": "rejected", "line_id": line_id, "reason": st.reason, "stage": st.stage}
+            return {"outcome": "rejected", "line_id": line_id, "reason": st.reason, "stage": st.stage,
+                    "refusal": st.refusal}
         if st.line_id != line_id:
             continue
-        if st.stage in (Stage.APPROACH, Stage.SCAN, Stage.RETRACT):
+        if st.stage in (Stage.APPROACH, Stage.SCAN, Stage.RETRACT, Stage.LIFT):
             started = True
         if started and st.stage in (Stage.DONE, Stage.ABORTED):
-            return {"outcome": st.stage, "line_id": line_id, "reason": st.reason, "stage": st.stage,
-                    "progress": st.progress, "stamp_ns": st.stamp_ns}
+            out = {"outcome": st.stage, "line_id": line_id, "reason": st.reason, "stage": st.stage,
+                   "progress": st.progress, "stamp_ns": st.stamp_ns}
+            if st.rows:  # an area: its rows and how much of the raster was done
+                out.update(rows=st.rows, passes=st.passes, area_done=st.area_done)
+            return out
     return {"outcome": "timeout", "line_id": line_id, "reason": f"no outcome within {timeout_s} s",
             "stage": last.stage if last else ""}
 

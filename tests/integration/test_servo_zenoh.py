@@ -169,3 +169,56 @@ def test_drs_estop_publishes_engage_and_release(capsys, monkeypatch) -> None:
         token.undeclare()
     out = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
     assert [o["estop"] for o in out] == ["engaged", "released"] and out[0]["robot_io_seen"] is True
+
+
+def _region_px(system: System, half_x_m: float, half_y_m: float) -> list[list[float]]:
+    cam = system.plant.camera
+    corners = [[0.6 - half_x_m, -half_y_m], [0.6 + half_x_m, -half_y_m], [0.6 + half_x_m, half_y_m],
+               [0.6 - half_x_m, half_y_m]]
+    return [[round(float(x), 1) for x in cam.project(np.array([x, y, 0.1]))] for x, y in corners]
+
+
+@pytest.mark.timeout(120)
+def test_drs_area_wait_rasters_a_region_to_done_and_refuses_a_bow_tie(system: System, capsys, monkeypatch) -> None:
+    from drs_scan.cli import main
+
+    monkeypatch.setenv("DRS_KEY_PREFIX", system.keys.prefix)
+    poly = _region_px(system, 0.003, 0.002)
+    argv = ["--connect", system.endpoint, "area", *(f"{u},{v}" for u, v in poly), "--spacing-mm", "2",
+            "--speed-mm-s", "5", "--id", "area-1", "--wait", "--timeout-s", "60"]
+    rc = main(argv)
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if x.startswith("{")]
+    assert rc == 0, lines
+    plan = next(x for x in lines if "plan" in x)
+    assert plan["rows"] >= 3 and plan["passes"] == 1 and plan["spacing_mm"] <= 2.0
+    assert lines[-1]["outcome"] == Stage.DONE and lines[-1]["rows"] == plan["rows"]
+    assert lines[-1]["area_done"] == pytest.approx(1.0)
+    bow_tie = [poly[0], poly[2], poly[1], poly[3]]
+    rc = main(["--connect", system.endpoint, "area", *(f"{u},{v}" for u, v in bow_tie), "--id", "area-2",
+               "--no-check", "--wait", "--timeout-s", "20"])
+    out = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert rc == 1 and out["outcome"] == "rejected" and out["refusal"] == "self_crossing", out
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.skipif(not Path(ZENOH).exists(), reason="zenoh-cli not installed")
+def test_zenoh_cli_put_of_a_polygon_starts_an_area_scan(system: System) -> None:
+    cfg = ["--connect", system.endpoint, "--cfg", "scouting/multicast/enabled:false"]
+    sub = subprocess.Popen([ZENOH, *cfg, "subscribe", "--decoder", "drs", "-k", f"{system.keys.prefix}/servo/status"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert json.loads(sub.stdout.readline())["_schema"] == "drs.ServoStatus"
+        value = json.dumps({"polygon": _region_px(system, 0.002, 0.0015), "spacing_mm": 2, "id": "cli-area"})
+        put = subprocess.run([ZENOH, *cfg, "put", "--encoder", "drs", "-k", system.keys.target, "-v", value],
+                             capture_output=True, text=True, timeout=60)
+        assert put.returncode == 0, put.stderr
+        for _ in range(3000):
+            d = json.loads(sub.stdout.readline())
+            if d["line_id"] == "cli-area" and d["stage"] in (Stage.SCAN, Stage.DONE):
+                assert d["rows"] >= 2 and d["passes"] == 1 and d["plan_seq"] >= 0
+                break
+        else:
+            pytest.fail("no status of the area's scan")
+    finally:
+        sub.terminate()
+        sub.wait(timeout=10)

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from common import codec
 from common.schemas import AreaTarget, Refusal, RowDirection, Stage
 from drs_scan import zenoh_codec
+from drs_scan.area_trials import distance_to_path, inside_polygon
 from services.servo import closed_loop
 from services.servo.area import (
     AreaRejected,
@@ -52,27 +53,15 @@ def plan(poly_px, spacing_mm=2.0, direction=RowDirection.VIEW, area=None):
 
 def path_distance(passes, pts: np.ndarray) -> np.ndarray:
     """Distance (m) of each point (N, 2) to the nearest segment of any pass."""
-    best = np.full(len(pts), np.inf)
-    for p in passes:
-        for a, b in zip(p.points_xy_m[:-1], p.points_xy_m[1:], strict=True):
-            ab = b - a
-            t = np.clip(((pts - a) @ ab) / max(float(ab @ ab), 1e-18), 0, 1)
-            best = np.minimum(best, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1))
-    return best
+    return np.min([distance_to_path(pts, p.points_xy_m) for p in passes], axis=0)
 
 
 def grid_inside(poly_xy: np.ndarray, step_m: float = 2e-4) -> np.ndarray:
-    """Grid points inside the polygon (even-odd rule, vectorised)."""
+    """Grid points inside the polygon."""
     lo, hi = poly_xy.min(0), poly_xy.max(0)
     xs, ys = np.meshgrid(np.arange(lo[0], hi[0], step_m), np.arange(lo[1], hi[1], step_m))
     pts = np.column_stack([xs.ravel(), ys.ravel()])
-    inside = np.zeros(len(pts), bool)
-    for a, b in zip(poly_xy, np.roll(poly_xy, -1, axis=0), strict=True):
-        crosses = (a[1] > pts[:, 1]) != (b[1] > pts[:, 1])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x = a[0] + (pts[:, 1] - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
-        inside ^= crosses & (pts[:, 0] < x)
-    return pts[inside]
+    return pts[inside_polygon(pts, poly_xy)]
 
 
 # ---------------------------------------------------------------------------- planner
@@ -253,7 +242,7 @@ def test_an_area_scan_on_the_fake_plant_rasters_the_region_in_contact_to_done() 
     done = [s.area_done for s in statuses]
     assert np.all(np.diff(done) >= -1e-9) and done[-1] == pytest.approx(1.0)
     poly_xy = np.asarray(poly)
-    d = path_distance([type("P", (), {"points_xy_m": a["pos_m"][scan][:, :2]})()], grid_inside(poly_xy, 3e-4))
+    d = distance_to_path(grid_inside(poly_xy, 3e-4), a["pos_m"][scan][:, :2])
     assert np.mean(d <= 1e-3) >= 0.95  # coverage: the region within 1 mm of the in-contact path
 
 
@@ -270,3 +259,37 @@ def test_a_region_that_needs_two_passes_lifts_between_them_and_approaches_again(
     assert stages.count(Stage.LIFT) == statuses[0].passes - 1
     assert stages.count(Stage.APPROACH) == statuses[0].passes
     assert {s.pass_index for s in statuses} == set(range(statuses[0].passes))
+
+
+# ---------------------------------------------------------------------------- service on a FakeBus
+
+
+def test_the_service_publishes_the_plan_reports_progress_and_refuses_with_the_reason() -> None:
+    from common.schemas import AreaPlan
+
+    from .test_service import KEYS, Rig
+
+    rig = Rig(start=(0.6, 0.0, 0.106))
+    plans = rig.user.subscribe(KEYS.servo_plan, capacity=16)
+    rig.run(0.2)
+    poly = plane_to_pixels(rig.plant.camera, np.asarray(rect(w=0.004, h=0.004)), 0.1).round(2).tolist()
+    rig.user.publish(KEYS.target, json.dumps({"polygon": poly, "spacing_mm": 2, "id": "svc-a"}).encode())
+    rig.run(1.0)
+    (p,) = [codec.decode(r.payload, AreaPlan) for r in plans.drain()]
+    assert p.line_id == "svc-a" and p.rows in (2, 3) and len(p.passes_px) == 1  # 4 mm, rows at <= 2 mm
+    assert p.surface_z_m == pytest.approx(0.1, abs=0.002)  # the tip's z less perception's height
+    assert rig.svc.snapshot()["plan"]["line_id"] == "svc-a"  # the servo/cmd/status reply's data
+    rig.user.publish(KEYS.target, json.dumps({"polygon": poly, "id": "svc-b"}).encode())  # while busy
+    rig.run(0.1)
+    busy = [s for s in rig.statuses if "svc-b" in s.reason]
+    assert busy and busy[-1].refusal == Refusal.BUSY
+    rig.run(30.0, until=lambda: rig.stage() == Stage.DONE)
+    assert rig.stage() == Stage.DONE
+    mine = [s for s in rig.statuses if s.line_id == "svc-a" and s.stage == Stage.SCAN]
+    assert {s.row for s in mine} - {-1} == set(range(p.rows)) and mine[-1].rows == p.rows
+    assert mine[0].plan_seq == p.seq
+    rig.user.publish(KEYS.target, json.dumps({"polygon": poly[:2], "id": "svc-c"}).encode())
+    rig.run(0.1)
+    bad = [s for s in rig.statuses if "svc-c" in s.reason]
+    assert bad and bad[-1].refusal == Refusal.BAD_POLYGON and "at least 3 vertices" in bad[-1].reason
+    rig.svc.close()
