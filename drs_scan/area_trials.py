@@ -191,3 +191,77 @@ def score_area(rec: AreaRecord, h_star_mm: float, region_xy_m: np.ndarray, radiu
         "cm2_per_min": float(area_mm2 / 100.0 / robot_min) if robot_min > 0 else float("nan"),
         "area_done": float(max((s.area_done for s in rec.statuses), default=0.0)),
     }
+
+
+@dataclass
+class AreaBenchConfig:
+    """``drs bench area``: rectangles of ``size_mm`` (x, y on the tissue) at random places on the
+    samples (``margin_mm`` inside each sample's edge), the tip placed ``start_height_mm`` above
+    the region's centre before each."""
+
+    trials: int = 4
+    seed: int = 1
+    samples: list[str] = field(default_factory=lambda: ["rump_steak", "liver_phantom", "lamb_liver",
+                                                         "stomach_phantom"])
+    size_mm: tuple[float, float] = (20.0, 15.0)
+    spacing_mm: float = 2.0
+    speed_mm_s: float = 5.0
+    start_height_mm: float = 10.0
+    sample_half_mm: float = 35.0
+    margin_mm: float = 8.0
+
+
+def rectangle_target(twin: Any, centre_xy_m: tuple[float, float], size_mm: tuple[float, float], spacing_mm: float,
+                     speed_mm_s: float, line_id: str, sample_id: str) -> tuple[AreaTarget, tuple[float, ...]]:
+    """An area target outlining a rectangle of the tissue (its corners' scene pixels, from the
+    twin's camera and surface) and the rectangle's bounds (x0, y0, x1, y1)."""
+    cx, cy = centre_xy_m
+    hx, hy = size_mm[0] / 2e3, size_mm[1] / 2e3
+    corners = [(cx - hx, cy - hy), (cx + hx, cy - hy), (cx + hx, cy + hy), (cx - hx, cy + hy)]
+    pts = np.array([[x, y, twin.surface_z_m(x, y)] for x, y in corners])
+    poly = twin.project_scene_px(pts).round(2).tolist()
+    return AreaTarget(poly, spacing_mm, speed_mm_s, line_id, sample_id), (cx - hx, cy - hy, cx + hx, cy + hy)
+
+
+def area_benchmark(cfg: AreaBenchConfig) -> dict[str, Any]:
+    """Area scans on the in-process twin rig (:mod:`drs_scan.twin_rig`, oracle perception), each
+    scored with :func:`score_area`; the medians over the trials."""
+    from services.servo.config import ServoConfig
+
+    from .twin_rig import twin_system
+
+    rng = np.random.default_rng(cfg.seed)
+    mixer = ServoConfig().mixer
+    rows: list[dict[str, Any]] = []
+    with twin_system() as (client, twin):
+        features, height = (client.bus.subscribe(k, capacity=64) for k in (client.keys.features, client.keys.height))
+        for i in range(cfg.trials):
+            sample = cfg.samples[i % len(cfg.samples)]
+            centre = client.robot("sample", id=sample)["tip_pos_m"][:2]
+            room = (cfg.sample_half_mm - cfg.margin_mm - np.asarray(cfg.size_mm) / 2) / 1e3
+            c = (float(centre[0] + rng.uniform(-room[0], room[0])), float(centre[1] + rng.uniform(-room[1], room[1])))
+            target, (x0, y0, x1, y1) = rectangle_target(twin, c, cfg.size_mm, cfg.spacing_mm, cfg.speed_mm_s,
+                                                        f"bench-area-s{cfg.seed}-{i:02d}", sample)
+            placed = client.robot("place", x_m=c[0], y_m=c[1], height_mm=cfg.start_height_mm)
+            client.wait_perception_locked(features, height, int(placed["time_ns"]), 30.0)
+            rec = run_area(client, target, timeout_s=600.0)
+            region = region_grid(target.polygon_px, twin.surface_z_m, twin.project_scene_px,
+                                 (x0 - 0.004, y0 - 0.004, x1 + 0.004, y1 + 0.004))
+            rows.append({"line_id": target.line_id, "sample": sample, "centre_xy_m": list(c),
+                         **score_area(rec, mixer.tuning_for(sample).h_star_mm, region)})
+
+    def med(key: str) -> float:
+        return float(np.median([r[key] for r in rows]))
+
+    return {
+        "config": {**cfg.__dict__, "size_mm": list(cfg.size_mm)},
+        "rig": "drs_scan.twin_rig: robot_io on the MuJoCo twin (real time), oracle perception "
+               "(0.5 px, 0.05 mm noise, 40 ms latency), servo with the shipped GMM-LLS model, real Zenoh",
+        "done": sum(r["final_stage"] == Stage.DONE for r in rows), "trials": len(rows),
+        "cm2_per_min": {"median": med("cm2_per_min"), "min": float(min(r["cm2_per_min"] for r in rows))},
+        "coverage": {"median": med("coverage"), "min": float(min(r["coverage"] for r in rows))},
+        "height_err_mm_median": float(np.median([r["height_err_mm"]["median"] for r in rows])),
+        "contact_lost_rows": int(sum(r["contact_lost_rows"] for r in rows)),
+        "robot_time_s_median": med("robot_time_s"),
+        "rows": rows,
+    }

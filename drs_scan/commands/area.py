@@ -1,4 +1,5 @@
-"""``drs area U1,V1 U2,V2 U3,V3 ...``: send servo a region to raster-scan in contact.
+"""``drs area U1,V1 U2,V2 U3,V3 ...``: send servo a region to raster-scan in contact; ``drs bench
+area``: area scans on the in-process twin rig (:func:`drs_scan.area_trials.area_benchmark`).
 
 Publishes an :class:`~common.schemas.AreaTarget` on ``keys.target`` (the line targets' key) and
 prints servo's plan (``keys.servo_plan``: rows, passes, spacing, area). With ``--wait`` it follows
@@ -15,6 +16,7 @@ import time
 import uuid
 from typing import Any
 
+from ._bench_registry import add_bench, emit_json
 from .servo import _wait_wall, bus_config, wait_outcome
 
 
@@ -85,8 +87,23 @@ def _plan_of(inbox: Any, line_id: str, timeout_s: float) -> dict[str, Any] | Non
     return None
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Area scans on the in-process twin rig: throughput, coverage, contact (JSON)."""
+    import logging
+
+    from drs_scan.area_trials import AreaBenchConfig, area_benchmark
+
+    logging.getLogger("services").setLevel(logging.WARNING)
+    cfg = AreaBenchConfig(trials=args.trials, seed=args.seed, size_mm=(args.size_mm[0], args.size_mm[1]),
+                          spacing_mm=args.spacing_mm, speed_mm_s=args.speed_mm_s)
+    out = area_benchmark(cfg)
+    out["command"] = "drs " + " ".join(sys.argv[1:])
+    emit_json(out, args.json)
+    return 0 if out["done"] == out["trials"] else 1
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``area``."""
+    """Add ``area`` and ``bench area``."""
     from common.schemas import RowDirection
 
     p = sub.add_parser("area", help="send servo a region to raster-scan in contact (image pixels)")
@@ -102,3 +119,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--discover-s", type=float, default=5.0, help="how long to look for servo on the bus")
     p.add_argument("--no-check", action="store_true", help="send even if it fails validation (testing)")
     p.set_defaults(func=cmd_area)
+
+    b = add_bench(sub, "area", "area scans on the twin (oracle perception): cm²/min, coverage, contact", cmd_bench)
+    b.add_argument("--trials", type=int, default=4, help="one region per trial, cycling through the samples")
+    b.add_argument("--seed", type=int, default=1)
+    b.add_argument("--size-mm", type=float, nargs=2, default=[20.0, 15.0], metavar=("X", "Y"))
+    b.add_argument("--spacing-mm", type=float, default=2.0)
+    b.add_argument("--speed-mm-s", type=float, default=5.0)

@@ -1,4 +1,4 @@
-"""An area scan on the MuJoCo twin over real Zenoh (:mod:`tests.integration.twin_rig`): a small
+"""An area scan on the MuJoCo twin over real Zenoh (:mod:`drs_scan.twin_rig`): a small
 region drawn on the scene image is rastered in contact to ``done`` — approached once, every row
 in contact, the region covered — scored with the twin's truth (its surface and camera, the tip
 positions and contact it reports)."""
@@ -12,8 +12,8 @@ import pytest
 
 from common.schemas import AreaTarget, Stage
 from drs_scan.area_trials import region_grid, run_area, score_area
+from drs_scan.twin_rig import twin_system
 from services.servo.config import ServoConfig
-from tests.integration.twin_rig import twin_system
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(400)]
 log = logging.getLogger(__name__)

@@ -1,4 +1,4 @@
-"""Closed loop on the MuJoCo twin over real Zenoh on loopback (:mod:`tests.integration.twin_rig`:
+"""Closed loop on the MuJoCo twin over real Zenoh on loopback (:mod:`drs_scan.twin_rig`:
 robot_io on the twin, the oracle perception and servo in threads), the trial runner as the user.
 One short approach + scan must reach ``done`` with the seed-style figures within bounds (scored
 with truth)."""
@@ -12,8 +12,8 @@ import pytest
 
 from drs_scan.client import SystemClient
 from drs_scan.trials import TrialConfig, run_trials
+from drs_scan.twin_rig import twin_system
 from services.servo.config import ServoConfig
-from tests.integration.twin_rig import twin_system
 
 pytestmark = pytest.mark.integration
 
