@@ -25,13 +25,11 @@ only: noticing that the robot clock itself stopped (robot_io gone), which only s
 
 from __future__ import annotations
 
-import bisect
 import collections
 import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,13 +49,13 @@ from common.schemas import (
     Target,
 )
 
-from .area import check_area, plan_raster, to_plan
 from .camera import PinholeCamera, configured_camera
 from .config import SampleTuning, ServoConfig
 from .ibvs import Ibvs, feature_error, feedforward, surface_inverse, tip_weight
 from .jacobian import InverseJacobian
 from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
 from .raster import AreaRun
+from .scanline import Line, ScanState, z_at
 
 log = logging.getLogger(__name__)
 
@@ -74,45 +72,6 @@ ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT, Stage.LIFT)
 Z_HISTORY_LEN = 600  # robot states kept for carrying the height forward (3 s at 200 Hz)
 ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
 MIN_SEGMENT_PX = 0.5  # an area's segments shorter than this in the image are passed over
-
-
-@dataclass
-class Line:
-    """The active target line (pixels) and its scan speed."""
-
-    start: np.ndarray
-    end: np.ndarray
-    speed_mm_s: float
-    line_id: str
-    sample_id: str
-
-    @property
-    def length_px(self) -> float:
-        return float(np.linalg.norm(self.end - self.start))
-
-    @property
-    def direction(self) -> np.ndarray:
-        return (self.end - self.start) / self.length_px
-
-    def point(self, sigma_px: float) -> np.ndarray:
-        return self.start + self.direction * sigma_px
-
-
-@dataclass
-class ScanState:
-    """Progress of the scan: how far the tip has come along the line (px, never decreasing), the
-    speed loop (integral, filtered measured tip speed in m/s, feed-forward scale), and when the
-    progress last advanced and the end was reached (robot time)."""
-
-    sigma_px: float = 0.0
-    speed_integral: float = 0.0
-    speed_m_s: float | None = None  # starts at the set speed (no wind-up while the tip accelerates)
-    scale: float = 1.0
-    end_since_ns: int | None = None
-    advanced_ns: int | None = None  # last robot time the progress grew by 1 px
-    advanced_px: float = 0.0  # the progress then
-    off_line_since_ns: int | None = None  # tracking error above scan_abort_err_px since
-    at_end_since_ns: int | None = None  # the features within end_tol_px of the line's end since
 
 
 class ServoController:
@@ -252,17 +211,14 @@ class ServoController:
         problem = self._admission()
         if problem:
             return problem, None
-        poly = check_area(t, self.cfg.targets, self.cfg.area)
         z = self.cfg.area.surface_z_m
         if self.height is not None and self.robot is not None and len(self.robot.tip_pos_m) >= 3:
             z = float(self.robot.tip_pos_m[2]) - self.height_now_mm() / 1000.0
-        raster = plan_raster(poly, self.camera, z, t.spacing_mm, t.row_direction, self.cfg.area)
+        self.area = AreaRun.start(t, self.cfg, self.camera, z, stamp_ns=self.now_ns(), seq=self.plan_seq + 1)
         self.plan_seq += 1
-        plan = to_plan(t, raster, self.camera, stamp_ns=self.now_ns(), seq=self.plan_seq)
-        self.area = AreaRun(t, raster, plan)
         self._area_line()
         self._start()
-        return None, plan
+        return None, self.area.plan
 
     def _admission(self) -> str | None:
         """Why no target can start now (busy, robot not available; kind in ``refused_for``)."""
@@ -480,7 +436,7 @@ class ServoController:
         measurement when the robot history does not cover its stamp."""
         assert self.height is not None
         for h in (self._height_measured, self.height):  # perception's held predictions carry old values
-            z_then = _z_at(self._z_history, h.stamp_ns) if h is not None else None
+            z_then = z_at(self._z_history, h.stamp_ns) if h is not None else None
             if h is not None and z_then is not None:
                 return float(h.height_mm + (self._z_history[-1][1] - z_then) * 1000.0)
         return float(self.height.height_mm)
@@ -663,27 +619,9 @@ class ServoController:
             error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
             beta=float(self._beta), progress=self.progress(), rejected=self.rejected, refusal=self.refusal,
         )
-        a = self.area
-        if a is not None:
-            scanning = self.stage == Stage.SCAN
-            st.row = a.current_row() if scanning else -1
-            st.rows, st.passes, st.pass_index = a.raster.rows, a.passes, a.pass_index
-            st.area_done = a.area_done(self.progress() if scanning else 0.0)
-            st.plan_seq = a.plan.seq
+        if self.area is not None:
+            self.area.fill_status(st, self.stage == Stage.SCAN, self.progress())
         return st
-
-
-def _z_at(history: collections.deque[tuple[int, float]], stamp_ns: int) -> float | None:
-    """Tip z (m) at ``stamp_ns``, linearly interpolated in ``(stamp_ns, z)`` history; None when
-    the history does not cover it."""
-    if not history or stamp_ns < history[0][0] or stamp_ns > history[-1][0]:
-        return None
-    i = bisect.bisect_left(history, stamp_ns, key=lambda item: item[0])
-    t1, z1 = history[i]
-    if t1 == stamp_ns or i == 0:
-        return z1
-    t0, z0 = history[i - 1]
-    return z0 + (z1 - z0) * (stamp_ns - t0) / (t1 - t0)
 
 
 def _finite(values: list[float]) -> bool:

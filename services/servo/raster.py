@@ -9,9 +9,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.schemas import AreaPlan, AreaTarget
+from common.schemas import AreaPlan, AreaTarget, ServoStatus
 
-from .area import Raster
+from .area import Raster, check_area, plan_raster, to_plan
+from .camera import PinholeCamera
+from .config import ServoConfig
 
 
 @dataclass
@@ -24,6 +26,21 @@ class AreaRun:
     pass_index: int = 0
     segment: int = 0
     rows_done_mm: float = 0.0
+
+    @classmethod
+    def start(cls, t: AreaTarget, cfg: ServoConfig, camera: PinholeCamera, surface_z_m: float, *,
+             stamp_ns: int, seq: int) -> AreaRun:
+        """Check and plan ``t`` on the plane ``z = surface_z_m`` (AreaRejected if it cannot be)."""
+        poly = check_area(t, cfg.targets, cfg.area)
+        raster = plan_raster(poly, camera, surface_z_m, t.spacing_mm, t.row_direction, cfg.area)
+        return cls(t, raster, to_plan(t, raster, camera, stamp_ns=stamp_ns, seq=seq))
+
+    def fill_status(self, st: ServoStatus, scanning: bool, segment_fraction: float) -> None:
+        """Write the area's progress into a status (``scanning``: in stage scan)."""
+        st.row = self.current_row() if scanning else -1
+        st.rows, st.passes, st.pass_index = self.raster.rows, self.passes, self.pass_index
+        st.area_done = self.area_done(segment_fraction if scanning else 0.0)
+        st.plan_seq = self.plan.seq
 
     def __post_init__(self) -> None:
         self._px = [np.asarray(p, float).reshape(-1, 2) for p in self.plan.passes_px]
