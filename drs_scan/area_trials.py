@@ -25,6 +25,7 @@ message stamps; the wall-time timeout only guards against a stopped system.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ from common.schemas import AreaPlan, AreaTarget, ServoStatus, SimTruth, Stage
 from .client import ClientError, SystemClient
 
 TERMINAL = (Stage.DONE, Stage.ABORTED)
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -249,6 +251,9 @@ def area_benchmark(cfg: AreaBenchConfig) -> dict[str, Any]:
                                  (x0 - 0.004, y0 - 0.004, x1 + 0.004, y1 + 0.004))
             rows.append({"line_id": target.line_id, "sample": sample, "centre_xy_m": list(c),
                          **score_area(rec, mixer.tuning_for(sample).h_star_mm, region)})
+            log.info("area trial %d/%d on %s: %s, %.2f cm²/min, coverage %.3f, height err %.2f mm, %d rows lost",
+                     i + 1, cfg.trials, sample, rows[-1]["final_stage"], rows[-1]["cm2_per_min"],
+                     rows[-1]["coverage"], rows[-1]["height_err_mm"]["median"], rows[-1]["contact_lost_rows"])
 
     def med(key: str) -> float:
         return float(np.median([r[key] for r in rows]))

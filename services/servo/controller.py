@@ -240,7 +240,8 @@ class ServoController:
         assert self.area is not None
         a, b = self.area.segment_px()
         t = self.area.target
-        self.line = Line(np.asarray(a, float), np.asarray(b, float), t.speed_mm_s, t.line_id, t.sample_id)
+        self.line = Line(np.asarray(a, float), np.asarray(b, float), t.speed_mm_s, t.line_id, t.sample_id,
+                         self.area.segment_world_dir())
 
     def _next_segment(self) -> None:
         """Slide on to the pass's next segment in contact (the speed loop carries on)."""
@@ -466,8 +467,13 @@ class ServoController:
 
     def _tissue_direction(self, j_inv: np.ndarray) -> np.ndarray:
         """Unit horizontal direction (world) in which the tip must move for its image to move
-        along the line: ``J⁺ [d; d]`` without its vertical part, normalised."""
+        along the line: ``J⁺ [d; d]`` without its vertical part, normalised — or, for an area's
+        segment, its direction on the contact plane from the plan (the camera model maps the
+        rows exactly where the Jacobian's direction is a few degrees off: that error left the
+        rows 0.2-0.45 mm to one side of their travel, alternating with the boustrophedon)."""
         assert self.line is not None
+        if self.line.world_dir is not None:
+            return self.line.world_dir
         u = feedforward(j_inv, self.line.direction)
         u[2] = 0.0
         norm = float(np.linalg.norm(u))

@@ -57,6 +57,14 @@ class AreaRun:
         pts = self._px[self.pass_index]
         return pts[self.segment], pts[self.segment + 1]
 
+    def segment_world_dir(self) -> np.ndarray | None:
+        """Unit direction (world x, y, 0) of the current segment on the contact plane (None for a
+        segment of no length)."""
+        pts = self.raster.passes[self.pass_index].points_xy_m
+        d = pts[self.segment + 1] - pts[self.segment]
+        n = float(np.linalg.norm(d))
+        return np.array([d[0] / n, d[1] / n, 0.0]) if n > 1e-9 else None
+
     def row(self) -> int:
         """Raster row of the current segment (-1: a joining segment)."""
         return int(self.plan.segment_rows[self.pass_index][self.segment])

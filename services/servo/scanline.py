@@ -12,13 +12,16 @@ import numpy as np
 
 @dataclass
 class Line:
-    """The active target line (pixels) and its scan speed."""
+    """The active target line (pixels) and its scan speed. ``world_dir``: the unit horizontal
+    direction (world x, y, 0) the tip moves along it, where known (an area's segment, from its
+    plan on the contact plane); None for a line (the Jacobian gives it)."""
 
     start: np.ndarray
     end: np.ndarray
     speed_mm_s: float
     line_id: str
     sample_id: str
+    world_dir: np.ndarray | None = None
 
     @property
     def length_px(self) -> float:

@@ -54,20 +54,12 @@ def parse_any(payload: bytes | bytearray | memoryview | str) -> Target | AreaTar
 
 
 def parse_target(payload: bytes | bytearray | memoryview | str) -> Target:
-    """Decode a target payload (see module doc); DecodeError with a reason if it is malformed."""
-    raw = payload.encode("utf-8") if isinstance(payload, str) else bytes(payload)
-    text = raw.strip()
-    if not text:
-        raise DecodeError("empty target payload")
-    if not text.startswith(b"{"):
-        return codec.decode(raw, Target)
-    try:
-        body = json.loads(text.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DecodeError(f"invalid JSON: {exc}") from exc
-    if not isinstance(body, dict):
-        raise DecodeError("JSON target must be an object")
-    return codec.from_fields(Target, _long_form(body))
+    """Decode a line target payload (see module doc); DecodeError with a reason if it is
+    malformed or not a line."""
+    t = parse_any(payload)
+    if not isinstance(t, Target):
+        raise DecodeError(f"expected {Target.SCHEMA}, got {AreaTarget.SCHEMA}")
+    return t
 
 
 def _long_form(body: dict[str, Any]) -> dict[str, Any]:
