@@ -115,6 +115,7 @@ area:
   max_extent_mm: 80.0
   max_rows: 200
   max_join_mm: 20.0
+  tracking_margin_mm: 0.15
   workspace_min_xy_m: [0.3, -0.4]
   workspace_max_xy_m: [0.9, 0.4]
   surface_z_m: 0.07

@@ -202,7 +202,7 @@ class AreaBenchConfig:
     the region's centre before each."""
 
     trials: int = 4
-    seed: int = 1
+    seed: int = 2
     samples: list[str] = field(default_factory=lambda: ["rump_steak", "liver_phantom", "lamb_liver",
                                                          "stomach_phantom"])
     size_mm: tuple[float, float] = (20.0, 15.0)

@@ -96,6 +96,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     logging.getLogger("services").setLevel(logging.WARNING)
     cfg = AreaBenchConfig(trials=args.trials, seed=args.seed, size_mm=(args.size_mm[0], args.size_mm[1]),
                           spacing_mm=args.spacing_mm, speed_mm_s=args.speed_mm_s)
+    if args.samples:
+        cfg.samples = list(args.samples)
     out = area_benchmark(cfg)
     out["command"] = "drs " + " ".join(sys.argv[1:])
     emit_json(out, args.json)
@@ -122,7 +124,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     b = add_bench(sub, "area", "area scans on the twin (oracle perception): cm²/min, coverage, contact", cmd_bench)
     b.add_argument("--trials", type=int, default=4, help="one region per trial, cycling through the samples")
-    b.add_argument("--seed", type=int, default=1)
+    b.add_argument("--seed", type=int, default=2, help="regions' seed (1 was used for tuning)")
+    b.add_argument("--samples", nargs="+", default=None, help="samples, cycled (default: all four)")
     b.add_argument("--size-mm", type=float, nargs=2, default=[20.0, 15.0], metavar=("X", "Y"))
     b.add_argument("--spacing-mm", type=float, default=2.0)
     b.add_argument("--speed-mm-s", type=float, default=5.0)

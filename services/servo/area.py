@@ -270,8 +270,9 @@ def plan_raster(poly_px: np.ndarray, cam: PinholeCamera, surface_z_m: float, spa
                 direction: str, area: AreaConfig) -> Raster:
     """The boustrophedon plan of a checked polygon (pixels) on the plane ``z = surface_z_m``.
 
-    Rows are spread evenly across the region's extent (``n = ceil(extent / spacing)`` rows,
-    ``extent / n`` apart, the outer ones half a spacing inside); pieces shorter than
+    Rows are spread evenly across the region's extent (``n = ceil(extent / s)`` rows, ``extent /
+    n`` apart, the outer ones half that inside, ``s = spacing_mm - 2 area.tracking_margin_mm``,
+    at least half the spacing); pieces shorter than
     ``area.min_piece_mm`` are dropped. Raises AreaRejected for a region off the plane, outside
     the workspace, too large or too small."""
     poly = pixels_to_plane(cam, poly_px, surface_z_m)
@@ -289,7 +290,7 @@ def plan_raster(poly_px: np.ndarray, cam: PinholeCamera, surface_z_m: float, spa
     if max(extent, float(np.ptp(ab[:, 0]))) * 1e3 > area.max_extent_mm:
         raise AreaRejected(Refusal.TOO_LARGE, f"the region is {max(extent, float(np.ptp(ab[:, 0]))) * 1e3:.0f} mm "
                                               f"across (limit {area.max_extent_mm:.0f} mm)")
-    spacing = spacing_mm / 1e3
+    spacing = max(spacing_mm - 2 * area.tracking_margin_mm, 0.5 * spacing_mm) / 1e3
     n = max(1, math.ceil(extent / spacing - 1e-9))
     if n > area.max_rows:
         raise AreaRejected(Refusal.TOO_LARGE, f"{n} rows at {spacing_mm} mm (limit {area.max_rows})")

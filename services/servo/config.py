@@ -245,6 +245,10 @@ class AreaConfig:
     max_extent_mm: float = 80.0
     max_rows: int = 200
     max_join_mm: float = 20.0  # longest in-contact join between two rows; beyond it servo lifts
+    tracking_margin_mm: float = 0.15
+    """Rows are planned at most ``spacing_mm - 2 tracking_margin_mm`` apart, so that rows tracked
+    this far to one side still leave every point within ``spacing_mm / 2`` of one (on the twin,
+    with the plan's direction feed-forward, rows sat 0.0-0.17 mm off their plan)."""
     workspace_min_xy_m: list[float] = field(default_factory=lambda: [0.30, -0.40])
     workspace_max_xy_m: list[float] = field(default_factory=lambda: [0.90, 0.40])
     surface_z_m: float = 0.07  # contact plane when no height measurement is at hand (world z, m)

@@ -75,7 +75,7 @@ def test_pixels_and_plane_round_trip() -> None:
 def test_a_rectangle_is_one_pass_of_evenly_spaced_rows_covering_it() -> None:
     r = plan(region_px(rect()), 2.0)
     assert len(r.passes) == 1 and r.rows >= 5
-    assert r.spacing_mm <= 2.0 + 1e-9
+    assert r.spacing_mm <= 2.0 - 2 * AreaConfig().tracking_margin_mm + 1e-9  # room for tracking errors
     rows = r.passes[0].segment_rows
     assert [x for x in rows if x >= 0] == list(range(r.rows))  # rows in order, joined in contact
     assert all(x == -1 for x in rows[1::2])  # row, join, row, join, ...
@@ -91,7 +91,7 @@ def test_view_rows_run_along_the_sight_line_and_long_rows_along_the_longest_exte
     seg = view.passes[0].points_xy_m[1] - view.passes[0].points_xy_m[0]
     sight = np.array([0.6, 0.0]) - CAM.position_m[:2]
     assert abs(seg @ sight) / np.linalg.norm(seg) / np.linalg.norm(sight) > 0.99
-    assert long.rows == 4 and view.rows >= 15  # 8 mm across vs 30 mm across
+    assert long.rows == 5 and view.rows >= 17  # 8 mm across vs 30 mm across, rows <= 1.7 mm apart
 
 
 def test_a_u_shaped_region_is_covered_and_its_path_stays_inside() -> None:
