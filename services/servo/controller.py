@@ -302,7 +302,7 @@ class ServoController:
             return
         log.warning("aborting line %s: %s", self.line.line_id if self.line else "", reason)
         self._outcome = Stage.ABORTED
-        if retract and self.stage not in (Stage.RETRACT, Stage.LIFT) and self.robot is not None:
+        if retract and self.stage != Stage.RETRACT and self.robot is not None:  # a lift goes on up
             self._set_stage(Stage.RETRACT, reason)
         else:
             self._set_stage(Stage.ABORTED, reason)

@@ -293,3 +293,15 @@ def test_the_service_publishes_the_plan_reports_progress_and_refuses_with_the_re
     bad = [s for s in rig.statuses if "svc-c" in s.reason]
     assert bad and bad[-1].refusal == Refusal.BAD_POLYGON and "at least 3 vertices" in bad[-1].reason
     rig.svc.close()
+
+
+def test_losing_the_features_mid_raster_aborts_the_area_with_its_progress_kept() -> None:
+    poly = rect(w=0.010, h=0.008)
+    plant = FakePlant(PlantConfig(seed=5, start_pos_m=[poly[0][0], poly[0][1], 0.11], drop_light_after_s=8.0))
+    ctl = make_controller(plant)
+    poly_px = plane_to_pixels(plant.camera, np.asarray(poly), plant.cfg.surface_z_m).tolist()
+    trace = closed_loop.run(ctl, plant, AreaTarget(poly_px, 2.0, 5.0, "area-lost"), 30.0)
+    assert trace.stage[-1] == Stage.ABORTED and "lost" in ctl.reason, ctl.reason
+    assert Stage.RETRACT in trace.stage  # retracted before the abort was final
+    st = ctl.status(0)
+    assert 0.0 < st.area_done < 1.0 and st.rows >= 5 and st.row == -1
