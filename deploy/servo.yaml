@@ -107,6 +107,7 @@ targets:
   max_speed_mm_s: 20.0
   max_id_len: 64
 area:
+  max_vertices: 64
   min_spacing_mm: 0.5
   max_spacing_mm: 10.0
   min_row_mm: 3.0

@@ -225,9 +225,11 @@ def rectangle_target(twin: Any, centre_xy_m: tuple[float, float], size_mm: tuple
     return AreaTarget(poly, spacing_mm, speed_mm_s, line_id, sample_id), (cx - hx, cy - hy, cx + hx, cy + hy)
 
 
-def area_benchmark(cfg: AreaBenchConfig) -> dict[str, Any]:
+def area_benchmark(cfg: AreaBenchConfig,
+                   progress: Callable[[dict[str, Any]], object] | None = None) -> dict[str, Any]:
     """Area scans on the in-process twin rig (:mod:`drs_scan.twin_rig`, oracle perception), each
-    scored with :func:`score_area`; the medians over the trials."""
+    scored with :func:`score_area`; the medians over the trials. ``progress`` gets the summary
+    of the trials so far after each one."""
     from services.servo.config import ServoConfig
 
     from .twin_rig import twin_system
@@ -254,7 +256,12 @@ def area_benchmark(cfg: AreaBenchConfig) -> dict[str, Any]:
             log.info("area trial %d/%d on %s: %s, %.2f cm²/min, coverage %.3f, height err %.2f mm, %d rows lost",
                      i + 1, cfg.trials, sample, rows[-1]["final_stage"], rows[-1]["cm2_per_min"],
                      rows[-1]["coverage"], rows[-1]["height_err_mm"]["median"], rows[-1]["contact_lost_rows"])
+            if progress is not None:
+                progress(_bench_summary(cfg, rows))
+    return _bench_summary(cfg, rows)
 
+
+def _bench_summary(cfg: AreaBenchConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
     def med(key: str) -> float:
         return float(np.median([r[key] for r in rows]))
 
@@ -263,6 +270,7 @@ def area_benchmark(cfg: AreaBenchConfig) -> dict[str, Any]:
         "rig": "drs_scan.twin_rig: robot_io on the MuJoCo twin (real time), oracle perception "
                "(0.5 px, 0.05 mm noise, 40 ms latency), servo with the shipped GMM-LLS model, real Zenoh",
         "done": sum(r["final_stage"] == Stage.DONE for r in rows), "trials": len(rows),
+        "trials_planned": cfg.trials,
         "cm2_per_min": {"median": med("cm2_per_min"), "min": float(min(r["cm2_per_min"] for r in rows))},
         "coverage": {"median": med("coverage"), "min": float(min(r["coverage"] for r in rows))},
         "height_err_mm_median": float(np.median([r["height_err_mm"]["median"] for r in rows])),

@@ -14,6 +14,7 @@ import json
 import sys
 import time
 import uuid
+from pathlib import Path
 from typing import Any
 
 from ._bench_registry import add_bench, emit_json
@@ -98,8 +99,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
                           spacing_mm=args.spacing_mm, speed_mm_s=args.speed_mm_s)
     if args.samples:
         cfg.samples = list(args.samples)
-    out = area_benchmark(cfg)
-    out["command"] = "drs " + " ".join(sys.argv[1:])
+    command = "drs " + " ".join(sys.argv[1:])
+
+    def save(partial: dict[str, Any]) -> None:  # after every trial: a cut-short run keeps what it measured
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps({**partial, "command": command}, indent=2, sort_keys=True) + "\n")
+
+    out = area_benchmark(cfg, save)
+    out["command"] = command
     emit_json(out, args.json)
     return 0 if out["done"] == out["trials"] else 1
 

@@ -81,6 +81,8 @@ def _seg_lengths(p: Pass) -> np.ndarray:
 def check_area(t: AreaTarget, limits: TargetLimits, area: AreaConfig) -> np.ndarray:
     """Content checks that need no camera: vertex count and values, image bounds, self-crossing,
     spacing, speed and ids. Returns the polygon as an (N, 2) array of pixels."""
+    if len(t.polygon_px) > area.max_vertices:
+        raise AreaRejected(Refusal.BAD_POLYGON, f"{len(t.polygon_px)} vertices (limit {area.max_vertices})")
     poly = _polygon(t.polygon_px)
     outside = [p for p in poly.tolist() if not (0 <= p[0] < IMAGE_WIDTH_PX and 0 <= p[1] < IMAGE_HEIGHT_PX)]
     if outside:

@@ -237,6 +237,7 @@ class AreaConfig:
     executes it. The contact plane's height is taken at the target's arrival from the robot's
     tip z less perception's height (the tissue below the tip), else ``surface_z_m``."""
 
+    max_vertices: int = 64  # a longer outline is refused (the planner's cost grows with it)
     min_spacing_mm: float = 0.5
     max_spacing_mm: float = 10.0
     min_row_mm: float = 3.0  # refused as too small when no raster row is this long

@@ -156,6 +156,7 @@ def test_any_simple_region_is_covered_within_half_a_spacing_by_a_path_inside_it(
 
 @pytest.mark.parametrize("poly, spacing, speed, refusal", [
     ([[300, 200], [340, 200]], 2.0, 5.0, Refusal.BAD_POLYGON),
+    ([[300 + 20 * np.cos(a), 240 + 20 * np.sin(a)] for a in np.linspace(0, 6, 65)], 2.0, 5.0, Refusal.BAD_POLYGON),
     ([[300, 200], [340, 200], [340, 200], [300, 230]], 2.0, 5.0, Refusal.BAD_POLYGON),
     ([[300, 200], [float("nan"), 200], [300, 230]], 2.0, 5.0, Refusal.BAD_POLYGON),
     ([[300, 200], [340, 230], [340, 200], [300, 230]], 2.0, 5.0, Refusal.SELF_CROSSING),  # a bow tie
