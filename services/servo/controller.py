@@ -260,7 +260,7 @@ class ServoController:
         if self.area is not None and self.area.has_next_pass():
             self.area.next_pass()
             self._area_line()
-            self._set_stage(Stage.LIFT, f"pass {self.area.pass_index} of {self.area.passes} next")
+            self._set_stage(Stage.LIFT, f"lifting to pass {self.area.pass_index + 1} of {self.area.passes}")
             return
         if self.area is not None:
             self.area.finish()
