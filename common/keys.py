@@ -9,8 +9,9 @@ several systems can share one Zenoh network.
 | robot/camera_info/<camera> | robot_io → perception, tools | CameraInfo (intrinsics, clock offset; 1 Hz) |
 | perception/features | perception → servo | Features |
 | perception/height | perception → servo | Height |
-| servo/target | CLI → servo | Target (msgpack or JSON) |
+| servo/target | CLI → servo | Target or AreaTarget (msgpack or JSON) |
 | servo/status | servo → all | ServoStatus |
+| servo/plan | servo → all | AreaPlan (an area scan's raster plan) |
 | robot/cmd/twist | servo → robot_io | Twist |
 | robot/estop | anyone → robot_io | EStop |
 | spectro/spectrum | spectro → all | Spectrum |
@@ -62,6 +63,10 @@ class Keys:
     @property
     def servo_status(self) -> str:
         return self._k("servo/status")
+
+    @property
+    def servo_plan(self) -> str:
+        return self._k("servo/plan")
 
     @property
     def twist(self) -> str:

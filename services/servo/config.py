@@ -232,6 +232,31 @@ class TargetLimits:
 
 
 @dataclass
+class AreaConfig:
+    """Area targets (``services.servo.area``): limits of a region and its raster, and how servo
+    executes it. The contact plane's height is taken at the target's arrival from the robot's
+    tip z less perception's height (the tissue below the tip), else ``surface_z_m``."""
+
+    max_vertices: int = 64  # a longer outline is refused (the planner's cost grows with it)
+    min_spacing_mm: float = 0.5
+    max_spacing_mm: float = 10.0
+    min_row_mm: float = 3.0  # refused as too small when no raster row is this long
+    min_piece_mm: float = 0.5  # row pieces shorter than this (at a pointed end) are not scanned
+    max_area_mm2: float = 2500.0
+    max_extent_mm: float = 80.0
+    max_rows: int = 200
+    max_join_mm: float = 20.0  # longest in-contact join between two rows; beyond it servo lifts
+    tracking_margin_mm: float = 0.15
+    """Rows are planned at most ``spacing_mm - 2 tracking_margin_mm`` apart, so that rows tracked
+    this far to one side still leave every point within ``spacing_mm / 2`` of one (on the twin,
+    with the plan's direction feed-forward, rows sat 0.0-0.17 mm off their plan)."""
+    workspace_min_xy_m: list[float] = field(default_factory=lambda: [0.30, -0.40])
+    workspace_max_xy_m: list[float] = field(default_factory=lambda: [0.90, 0.40])
+    surface_z_m: float = 0.07  # contact plane when no height measurement is at hand (world z, m)
+    lift_mm: float = 5.0  # lift between two passes of a region
+
+
+@dataclass
 class ServoConfig:
     """Everything the servo service needs."""
 
@@ -242,6 +267,7 @@ class ServoConfig:
     stages: StageConfig = field(default_factory=StageConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     targets: TargetLimits = field(default_factory=TargetLimits)
+    area: AreaConfig = field(default_factory=AreaConfig)
     twist_hz: float = 30.0  # minimum twist rate while active (robot time); features drive it
     status_hz: float = 10.0  # minimum status rate (robot time and wall time)
     poll_s: float = 0.005  # wall-time wait for the next features before servicing other inputs

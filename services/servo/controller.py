@@ -7,6 +7,14 @@ Stages (``common.schemas.Stage``)::
       any active stage ──problem──► retract ──► aborted     (or straight to aborted when the
                                                              robot cannot move: e-stop, robot lost)
 
+An area target (:class:`~common.schemas.AreaTarget`) is planned into passes of segments
+(:mod:`services.servo.area`); servo approaches the first segment's start once, scans each
+segment as a line and slides on to the next one in contact, and between passes lifts
+(``lift``, by ``area.lift_mm``) and approaches the next pass's start::
+
+    idle ──area──► approach ──► scan (segment ──► segment ...) ──end of pass──► lift ──► approach ...
+                                   ──end of the last pass──► retract ──► done
+
 ``retract`` (move straight up by ``retract_mm``) runs after a finished scan and after an abort;
 its status ``reason`` says why, and the terminal ``done``/``aborted`` is held (with the reason)
 until the next target, so a late observer still sees the outcome.
@@ -17,24 +25,37 @@ only: noticing that the robot clock itself stopped (robot_io gone), which only s
 
 from __future__ import annotations
 
-import bisect
 import collections
 import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from common.clock import RobotClock, age_s, ns_to_s, s_to_ns
 from common.errors import DrsError
-from common.schemas import EStop, Features, Height, RobotMode, RobotState, ServoStatus, Stage, Target
+from common.schemas import (
+    AreaPlan,
+    AreaTarget,
+    EStop,
+    Features,
+    Height,
+    Refusal,
+    RobotMode,
+    RobotState,
+    ServoStatus,
+    Stage,
+    Target,
+)
 
+from .camera import PinholeCamera, configured_camera
 from .config import SampleTuning, ServoConfig
 from .ibvs import Ibvs, feature_error, feedforward, surface_inverse, tip_weight
 from .jacobian import InverseJacobian
 from .mixer import HeightCompensator, blend_weight, final_limit, limit_descent, mix
+from .raster import AreaRun
+from .scanline import Line, ScanState, z_at
 
 log = logging.getLogger(__name__)
 
@@ -47,48 +68,10 @@ ROBOT_GONE = (NO_ROBOT, ROBOT_TOKEN_GONE, ROBOT_LOST, ROBOT_CLOCK_RESTARTED)
 the line failed for want of a robot, not through anything servo did (``drs eval`` runs such a
 trial again once the system is whole)."""
 
-ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
+ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT, Stage.LIFT)
 Z_HISTORY_LEN = 600  # robot states kept for carrying the height forward (3 s at 200 Hz)
 ACCEPTING = (Stage.IDLE, Stage.DONE, Stage.ABORTED)
-
-
-@dataclass
-class Line:
-    """The active target line (pixels) and its scan speed."""
-
-    start: np.ndarray
-    end: np.ndarray
-    speed_mm_s: float
-    line_id: str
-    sample_id: str
-
-    @property
-    def length_px(self) -> float:
-        return float(np.linalg.norm(self.end - self.start))
-
-    @property
-    def direction(self) -> np.ndarray:
-        return (self.end - self.start) / self.length_px
-
-    def point(self, sigma_px: float) -> np.ndarray:
-        return self.start + self.direction * sigma_px
-
-
-@dataclass
-class ScanState:
-    """Progress of the scan: how far the tip has come along the line (px, never decreasing), the
-    speed loop (integral, filtered measured tip speed in m/s, feed-forward scale), and when the
-    progress last advanced and the end was reached (robot time)."""
-
-    sigma_px: float = 0.0
-    speed_integral: float = 0.0
-    speed_m_s: float | None = None  # starts at the set speed (no wind-up while the tip accelerates)
-    scale: float = 1.0
-    end_since_ns: int | None = None
-    advanced_ns: int | None = None  # last robot time the progress grew by 1 px
-    advanced_px: float = 0.0  # the progress then
-    off_line_since_ns: int | None = None  # tracking error above scan_abort_err_px since
-    at_end_since_ns: int | None = None  # the features within end_tol_px of the line's end since
+MIN_SEGMENT_PX = 0.5  # an area's segments shorter than this in the image are passed over
 
 
 class ServoController:
@@ -97,8 +80,13 @@ class ServoController:
     world), or None when servo must not command (idle, terminal, robot lost)."""
 
     def __init__(self, cfg: ServoConfig, estimator: InverseJacobian,
-                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+                 wall_clock: Callable[[], float] = time.monotonic, camera: PinholeCamera | None = None) -> None:
         self.cfg = cfg
+        self.camera = camera or configured_camera(cfg.jacobian.camera)  # maps area targets onto the tissue
+        self.area: AreaRun | None = None
+        self.refusal = ""  # Refusal value of the last refused target ("" since an accepted one)
+        self.refused_for = Refusal.BUSY  # why submit_target/submit_area refused last
+        self.plan_seq = -1
         self.estimator = estimator
         self.wall_clock = wall_clock
         self.clock = RobotClock()
@@ -207,18 +195,79 @@ class ServoController:
     def submit_target(self, t: Target) -> str | None:
         """Start a validated target. Returns None if accepted, else the reason it was refused
         (busy, robot not available); the caller counts and reports refusals."""
-        if self.stage not in ACCEPTING:
-            return f"busy with line {self.line.line_id if self.line else ''!r} ({self.stage})"
-        problem = self._robot_problem() or self._robot_mode_problem()
+        problem = self._admission()
         if problem:
             return problem
         self.line = Line(np.asarray(t.start_px, float), np.asarray(t.end_px, float), t.speed_mm_s,
                          t.line_id, t.sample_id)
+        self.area = None
+        self._start()
+        return None
+
+    def submit_area(self, t: AreaTarget) -> tuple[str | None, AreaPlan | None]:
+        """Plan and start an area target. Returns ``(None, plan)`` if accepted, else ``(reason,
+        None)`` (busy, robot not available); a region that cannot be planned raises
+        :class:`~services.servo.area.AreaRejected` (its ``refusal`` says why). The contact plane
+        is at the tip's z less perception's height now (the tissue under the tip), else at
+        ``area.surface_z_m``."""
+        problem = self._admission()
+        if problem:
+            return problem, None
+        z = self.cfg.area.surface_z_m
+        if self.height is not None and self.robot is not None and len(self.robot.tip_pos_m) >= 3:
+            z = float(self.robot.tip_pos_m[2]) - self.height_now_mm() / 1000.0
+        self.area = AreaRun.start(t, self.cfg, self.camera, z, stamp_ns=self.now_ns(), seq=self.plan_seq + 1)
+        self.plan_seq += 1
+        self._area_line()
+        self._start()
+        return None, self.area.plan
+
+    def _admission(self) -> str | None:
+        """Why no target can start now (busy, robot not available; kind in ``refused_for``)."""
+        self.refused_for = Refusal.BUSY
+        if self.stage not in ACCEPTING:
+            return f"busy with line {self.line.line_id if self.line else ''!r} ({self.stage})"
+        self.refused_for = Refusal.NO_ROBOT
+        return self._robot_problem() or self._robot_mode_problem()
+
+    def _start(self) -> None:
         self.features = None  # only features newer than the target count
         self._scan = ScanState()
         self.notice = ""
+        self.refusal = ""
         self._set_stage(Stage.APPROACH, "")
-        return None
+
+    def _area_line(self) -> None:
+        """Make the area's current segment the active line."""
+        assert self.area is not None
+        a, b = self.area.segment_px()
+        t = self.area.target
+        self.line = Line(np.asarray(a, float), np.asarray(b, float), t.speed_mm_s, t.line_id, t.sample_id,
+                         self.area.segment_world_dir())
+
+    def _next_segment(self) -> None:
+        """Slide on to the pass's next segment in contact (the speed loop carries on)."""
+        assert self.area is not None
+        self.area.next_segment()
+        self._area_line()
+        while self.line is not None and self.line.length_px < MIN_SEGMENT_PX and not self.area.last_in_pass():
+            self.area.next_segment()  # a corner's sub-pixel step: nothing to servo along
+            self._area_line()
+        sc = self._scan
+        sc.sigma_px, sc.end_since_ns, sc.at_end_since_ns, sc.off_line_since_ns = 0.0, None, None, None
+        sc.advanced_ns, sc.advanced_px = self.now_ns(), 0.0
+
+    def _end_of_line(self, reason: str) -> None:
+        """The line (or the area's pass) is scanned: lift to the next pass, or retract and finish."""
+        if self.area is not None and self.area.has_next_pass():
+            self.area.next_pass()
+            self._area_line()
+            self._set_stage(Stage.LIFT, f"lifting to pass {self.area.pass_index + 1} of {self.area.passes}")
+            return
+        if self.area is not None:
+            self.area.finish()
+            reason = f"area scan complete ({self.area.raster.rows} rows)" + reason.removeprefix("scan complete")
+        self._finish(reason)
 
     # ------------------------------------------------------------------ helpers
 
@@ -246,7 +295,7 @@ class ServoController:
         self._prev_feat_ns = None
         if stage == Stage.SCAN:
             self._scan = ScanState()
-        if stage == Stage.RETRACT:
+        if stage in (Stage.RETRACT, Stage.LIFT):
             self._retract_z0 = float(self.robot.tip_pos_m[2]) if self.robot else None
 
     def abort(self, reason: str, retract: bool = True) -> None:
@@ -255,7 +304,7 @@ class ServoController:
             return
         log.warning("aborting line %s: %s", self.line.line_id if self.line else "", reason)
         self._outcome = Stage.ABORTED
-        if retract and self.stage != Stage.RETRACT and self.robot is not None:
+        if retract and self.stage != Stage.RETRACT and self.robot is not None:  # a lift goes on up
             self._set_stage(Stage.RETRACT, reason)
         else:
             self._set_stage(Stage.ABORTED, reason)
@@ -314,7 +363,7 @@ class ServoController:
         if problem:
             self.abort(problem, retract=False)
             return None, False
-        if self.stage == Stage.RETRACT:
+        if self.stage in (Stage.RETRACT, Stage.LIFT):
             return self._retract(), True
         safety = self.cfg.safety
         age, what = self._input_age_s()
@@ -392,7 +441,7 @@ class ServoController:
         measurement when the robot history does not cover its stamp."""
         assert self.height is not None
         for h in (self._height_measured, self.height):  # perception's held predictions carry old values
-            z_then = _z_at(self._z_history, h.stamp_ns) if h is not None else None
+            z_then = z_at(self._z_history, h.stamp_ns) if h is not None else None
             if h is not None and z_then is not None:
                 return float(h.height_mm + (self._z_history[-1][1] - z_then) * 1000.0)
         return float(self.height.height_mm)
@@ -422,8 +471,13 @@ class ServoController:
 
     def _tissue_direction(self, j_inv: np.ndarray) -> np.ndarray:
         """Unit horizontal direction (world) in which the tip must move for its image to move
-        along the line: ``J⁺ [d; d]`` without its vertical part, normalised."""
+        along the line: ``J⁺ [d; d]`` without its vertical part, normalised — or, for an area's
+        segment, its direction on the contact plane from the plan (the camera model maps the
+        rows exactly where the Jacobian's direction is a few degrees off: that error left the
+        rows 0.2-0.45 mm to one side of their travel, alternating with the boustrophedon)."""
         assert self.line is not None
+        if self.line.world_dir is not None:
+            return self.line.world_dir
         u = feedforward(j_inv, self.line.direction)
         u[2] = 0.0
         norm = float(np.linalg.norm(u))
@@ -504,15 +558,19 @@ class ServoController:
         if sc.end_since_ns is None and age_s(now, sc.advanced_ns) > c.scan_stall_s:
             self.abort(f"scan stalled for {age_s(now, sc.advanced_ns):.1f} s (tip not following)")
             return
+        if self.area is not None and not self.area.last_in_pass():
+            if sc.sigma_px >= self.line.length_px:  # a corner of the pass: slide on in contact
+                self._next_segment()
+            return
         if self._at_line_end(now):
-            self._finish("scan complete")
+            self._end_of_line("scan complete")
             return
         if sc.sigma_px >= self.line.length_px:
             end_err = float(np.linalg.norm(self._mean_feature() - self.line.end))
             if sc.end_since_ns is None:
                 sc.end_since_ns = now
             if age_s(now, sc.end_since_ns) > c.end_timeout_s:
-                self._finish(f"scan complete (end error {end_err:.1f} px)")
+                self._end_of_line(f"scan complete (end error {end_err:.1f} px)")
 
     def _mean_feature(self) -> np.ndarray:
         """Mean of the tip and the light centre (px): what the scan's progress follows."""
@@ -538,9 +596,14 @@ class ServoController:
         c = self.cfg.stages
         rs, z0 = self.robot, self._retract_z0
         done = True
+        rise_mm = self.cfg.area.lift_mm if self.stage == Stage.LIFT else c.retract_mm
         if rs is not None and z0 is not None:
             risen = (float(rs.tip_pos_m[2]) - z0) * 1000.0
-            done = risen >= c.retract_mm or age_s(self.now_ns(), self._stage_since_ns) > c.retract_timeout_s
+            done = risen >= rise_mm or age_s(self.now_ns(), self._stage_since_ns) > c.retract_timeout_s
+        if done and self.stage == Stage.LIFT:
+            self._set_stage(Stage.APPROACH, "")
+            self._scan = ScanState()
+            return None
         if done:
             self._set_stage(self._outcome, self.reason)
             return None
@@ -559,26 +622,16 @@ class ServoController:
         return float(self._scan.sigma_px / self.line.length_px) if self.line else 0.0
 
     def status(self, seq: int) -> ServoStatus:
-        """The status message of this instant."""
-        return ServoStatus(
+        """The status message of this instant (with the area's progress during an area scan)."""
+        st = ServoStatus(
             stamp_ns=self.now_ns(), seq=seq, stage=self.stage,
             line_id=self.line.line_id if self.line else "", reason=self.reason or self.notice,
             error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
-            beta=float(self._beta), progress=self.progress(), rejected=self.rejected,
+            beta=float(self._beta), progress=self.progress(), rejected=self.rejected, refusal=self.refusal,
         )
-
-
-def _z_at(history: collections.deque[tuple[int, float]], stamp_ns: int) -> float | None:
-    """Tip z (m) at ``stamp_ns``, linearly interpolated in ``(stamp_ns, z)`` history; None when
-    the history does not cover it."""
-    if not history or stamp_ns < history[0][0] or stamp_ns > history[-1][0]:
-        return None
-    i = bisect.bisect_left(history, stamp_ns, key=lambda item: item[0])
-    t1, z1 = history[i]
-    if t1 == stamp_ns or i == 0:
-        return z1
-    t0, z0 = history[i - 1]
-    return z0 + (z1 - z0) * (stamp_ns - t0) / (t1 - t0)
+        if self.area is not None:
+            self.area.fill_status(st, self.stage == Stage.SCAN, self.progress())
+        return st
 
 
 def _finite(values: list[float]) -> bool:

@@ -22,10 +22,9 @@ from common.codec import decode
 from common.schemas import ArmFault, RobotMode, RobotState, ServoStatus, Stage, Twist
 from drs_scan.client import ClientError, SystemClient
 from drs_scan.trials import TrialConfig, TrialRecord, run_trials
+from drs_scan.twin_rig import closed_loop
 from services.servo.config import ServoConfig
 from tests.conftest import wait_for
-
-from .twin_loop import closed_loop
 
 pytestmark = pytest.mark.integration
 

@@ -1,7 +1,7 @@
-"""Closed loop on the MuJoCo twin over real Zenoh on loopback: robot_io (the real service on the
-twin, cameras off), the oracle perception and servo (the shipped GMM-LLS model, default config),
-each in its own thread and Zenoh session, and the trial runner as the user. One short approach +
-scan must reach ``done`` with the seed-style figures within bounds (scored with truth)."""
+"""Closed loop on the MuJoCo twin over real Zenoh on loopback (:mod:`drs_scan.twin_rig`:
+robot_io on the twin, the oracle perception and servo in threads), the trial runner as the user.
+One short approach + scan must reach ``done`` with the seed-style figures within bounds (scored
+with truth)."""
 
 from __future__ import annotations
 
@@ -12,16 +12,15 @@ import pytest
 
 from drs_scan.client import SystemClient
 from drs_scan.trials import TrialConfig, run_trials
+from drs_scan.twin_rig import twin_system
 from services.servo.config import ServoConfig
-
-from .twin_loop import closed_loop
 
 pytestmark = pytest.mark.integration
 
 
 @pytest.fixture
 def system() -> Iterator[SystemClient]:
-    with closed_loop("sim") as (client, _, _):
+    with twin_system() as (client, _twin):
         yield client
 
 
