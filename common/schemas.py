@@ -220,10 +220,16 @@ class Spectrum:
     ``mu_drs`` is ``(R - D) / (W - D)`` after Savitzky–Golay smoothing on ``wavelength_nm``
     (468–720 nm). ``intensity`` is ``mu_i`` (mean of ``mu_drs``). ``tip_pos_m`` is the probe
     tip in the world frame at ``stamp_ns``; ``stage`` and ``line_id`` come from servo status.
+
+    Registration (version 2; :mod:`services.spectro.registration`, from the kinematics, the
+    calibrated scene camera and the cell description, never simulation truth): ``tip_px`` the
+    tip's scene pixel (u, v) with ``tip_px_sigma`` (px, 1 sigma); ``sample_frame`` the sample
+    whose frame ``surface_xy_mm`` is in (the surface point below the tip, mm, origin at the
+    sample centre, world axes) with ``surface_sigma_mm`` (1 sigma). Empty lists / "" where unknown.
     """
 
     SCHEMA: ClassVar[str] = "drs.Spectrum"
-    VERSION: ClassVar[int] = 1
+    VERSION: ClassVar[int] = 2
     stamp_ns: int
     seq: int
     wavelength_nm: np.ndarray
@@ -236,6 +242,11 @@ class Spectrum:
     device: str
     saturated: bool = False
     sample_id: str = ""
+    tip_px: list[float] = field(default_factory=list)
+    tip_px_sigma: float = 0.0
+    sample_frame: str = ""
+    surface_xy_mm: list[float] = field(default_factory=list)
+    surface_sigma_mm: float = 0.0
 
 
 @dataclass

@@ -41,6 +41,12 @@ sim:
     points_per_fibre: 12
     specular_lobe_deg: 15.0           # assumption
     white_r_mm2: 0.06                 # Spectralon level at the probe (assumption, fitted)
+  margin:                             # the margin scene: a tumour-like inclusion (docs/margin-map.md)
+    enabled: false                    # drs eval --area turns it on (sim.margin.enabled=true)
+    sample_id: lamb_liver
+    centre_mm: [3.0, -2.0]            # sample frame (origin at the sample centre, world axes)
+    radius_mm: 13.0
+    harmonics: [[3.0, 0.15, 0.4], [5.0, 0.06, 1.9]]   # r(theta) = R (1 + sum a cos(k theta + phase))
 
 seabreeze:
   backend: cseabreeze        # or pyseabreeze
@@ -69,3 +75,15 @@ recording:
   path: ''                   # empty: runs/spectro/spectro_<UTC>_<pid>.mcap
   fsync: false               # true: also survive power loss (slower)
   record_raw: false          # also record raw counts on /spectro/raw
+
+registration:                # every spectrum's scene pixel and sample-frame point (never sim truth)
+  enabled: true
+  camera_model_path: models/jacobian/analytic.npz   # calibrated scene camera (K, R, t)
+  samples:                   # cell description: id -> [centre_x_m, centre_y_m, half_size_m], robot frame
+    liver_phantom: [0.555, 0.045, 0.035]
+    stomach_phantom: [0.555, -0.045, 0.035]
+    rump_steak: [0.645, 0.045, 0.035]
+    lamb_liver: [0.645, -0.045, 0.035]
+  tip_sigma_mm: 0.2          # kinematics + probe calibration, 1 sigma (assumption)
+  placement_sigma_mm: 0.5    # sample placement in the cell description (assumption)
+  camera_sigma_px: 0.5       # calibrated camera's reprojection, 1 sigma (assumption)

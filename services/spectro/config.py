@@ -34,6 +34,24 @@ class ProbeConfig:
 
 
 @dataclass
+class MarginConfig:
+    """The margin scene of the twin: a tumour-like inclusion inside one sample (**assumption**).
+
+    Disabled by default. Where enabled, the spectra of ``sample_id`` come from the tumour optics
+    of :mod:`services.spectro.margin` inside a closed curve of the sample frame (mm, origin at the
+    sample centre, world axes): ``r(theta) = radius_mm (1 + sum a cos(k theta + phase))`` around
+    ``centre_mm``, ``harmonics`` rows ``[k, a, phase_rad]``. The inclusion lies under an unchanged
+    surface: the cameras do not see it, only the spectra do.
+    """
+
+    enabled: bool = False
+    sample_id: str = "lamb_liver"
+    centre_mm: list[float] = field(default_factory=lambda: [3.0, -2.0])
+    radius_mm: float = 13.0
+    harmonics: list[list[float]] = field(default_factory=lambda: [[3.0, 0.15, 0.4], [5.0, 0.06, 1.9]])
+
+
+@dataclass
 class SimSpectrometerConfig:
     """The simulated spectrometer (Flame-S-like detector, REFERENCE.md "Light source and
     spectrometer"): pixels, wavelength polynomial ``lambda(p) = c0 + c1 p + c2 p^2`` (nm),
@@ -71,6 +89,7 @@ class SimSpectrometerConfig:
     stale_reads_after_change: int = 1
     model_step_nm: float = 2.0
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    margin: MarginConfig = field(default_factory=MarginConfig)
 
 
 @dataclass
@@ -132,6 +151,33 @@ class RecordingConfig:
     record_raw: bool = False
 
 
+def _cell_samples() -> dict[str, list[float]]:
+    # The cell as built (docs/twin.md): platform centre (0.60, 0) m, 70 mm blocks at +-45 mm.
+    return {"liver_phantom": [0.555, 0.045, 0.035], "stomach_phantom": [0.555, -0.045, 0.035],
+            "rump_steak": [0.645, 0.045, 0.035], "lamb_liver": [0.645, -0.045, 0.035]}
+
+
+@dataclass
+class RegistrationConfig:
+    """Registration of each spectrum (robot frame → scene pixel and sample frame).
+
+    ``camera_model_path``: the calibrated scene camera (an ``.npz`` with ``K``, ``R``, ``t``, as
+    ``drs jacobian fit --method analytic`` writes from tip positions and detected tip pixels);
+    empty or missing: no pixel is registered. ``samples``: the cell description, sample id →
+    ``[centre_x_m, centre_y_m, half_size_m]`` in the robot frame (the sample frame has its origin
+    at the centre and the world axes). Uncertainties (1 sigma, **assumption**): ``tip_sigma_mm``
+    of the tip from the kinematics and probe calibration, ``placement_sigma_mm`` of a sample's
+    placement, ``camera_sigma_px`` of the calibrated camera's reprojection.
+    """
+
+    enabled: bool = True
+    camera_model_path: str = "models/jacobian/analytic.npz"
+    samples: dict[str, list[float]] = field(default_factory=_cell_samples)
+    tip_sigma_mm: float = 0.2
+    placement_sigma_mm: float = 0.5
+    camera_sigma_px: float = 0.5
+
+
 @dataclass
 class SpectroConfig:
     """The spectro service.
@@ -154,3 +200,4 @@ class SpectroConfig:
     processing: ProcessingConfig = field(default_factory=ProcessingConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)

@@ -43,6 +43,7 @@ from .config import SpectroConfig
 from .device import REFERENCE_KINDS, Spectrometer, SpectrometerError, TruthConsumer
 from .processing import SpectralProcessor
 from .recording import RecordingError, SessionRecorder
+from .registration import Registrar
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +115,7 @@ class SpectroService:
         self.band = Band(self.processor.band.start, self.processor.band.stop)
         self.store = CalibrationStore(cfg.calibration, info, self.band)
         self.recorder = recorder
+        self.registrar = Registrar(cfg.registration)
         self.counters = Counters()
         self.decoder = DecodeCounter(log)
         self.clock = RobotClock()
@@ -290,11 +292,14 @@ class SpectroService:
             return None
         stage, line_id, tip, sample = self._context(now_ns)
         info = self.spectrometer.info
+        reg = self.registrar.register(tip)
         spec = Spectrum(
             stamp_ns=now_ns, seq=self._seq, wavelength_nm=proc.wavelength_nm, mu_drs=mu,
             intensity=float(proc.intensity[0]), stage=stage, line_id=line_id, tip_pos_m=tip,
             integration_time_us=self.spectrometer.integration_time_us(), device=info.device_id,
-            saturated=bool(proc.saturated[0]), sample_id=sample,
+            saturated=bool(proc.saturated[0]), sample_id=sample, tip_px=reg.tip_px,
+            tip_px_sigma=reg.tip_px_sigma, sample_frame=reg.sample_frame, surface_xy_mm=reg.surface_xy_mm,
+            surface_sigma_mm=reg.surface_sigma_mm,
         )
         if not self._record(spec, raw):
             return None

@@ -33,7 +33,7 @@ from scipy.ndimage import gaussian_filter1d
 from common.errors import ConfigError
 from common.schemas import SimTruth
 
-from . import optics
+from . import margin, optics
 from .config import ProbeConfig, SimSpectrometerConfig
 from .device import REFERENCE_KINDS, DeviceInfo
 
@@ -174,6 +174,8 @@ class ForwardModel:
         self.probe = ProbeOptics(cfg.probe)
         self._fields: dict[str, optics.SampleFields] = {}
         self.models: dict[str, optics.TissueModel] = dict(optics.SAMPLES)
+        self.models[margin.TUMOUR_ID] = margin.TUMOUR
+        self.inclusion = margin.Inclusion.from_config(cfg.margin) if cfg.margin.enabled else None
 
     def set_model(self, sample_id: str, model: optics.TissueModel) -> None:
         """Replace the tissue model of ``sample_id`` (e.g. another StO2 for a study)."""
@@ -190,10 +192,15 @@ class ForwardModel:
             self._fields[sample_id] = optics.SampleFields(self.model_for(sample_id), self.cfg.seed)
         return self._fields[sample_id].at(np.asarray(xy_mm))
 
+    def tissue_id(self, state: ContactState) -> str:
+        """The tissue under the probe: the sample's, or the margin scene's inclusion."""
+        return margin.tissue_at(self.inclusion, state.sample_id, state.xy_mm)
+
     def coefficients_mm(self, state: ContactState, s_pressure: float) -> tuple[np.ndarray, np.ndarray]:
         """``(mu_a, mu_s')`` in mm⁻¹ on the model grid at ``state`` and pressure response ``s``."""
-        model = self.model_for(state.sample_id)
-        loc = self.local_optics(state.sample_id, state.xy_mm)
+        tissue = self.tissue_id(state)
+        model = self.model_for(tissue)
+        loc = self.local_optics(tissue, state.xy_mm)
         blood = loc.blood_scale * (1.0 - model.pressure.blood_drop * s_pressure)
         mu_a = model.mu_a_cm(self.wavelength_nm, blood_scale=blood, sto2=loc.sto2, fat=loc.fat,
                              pigment_scale=loc.pigment_scale) / 10.0
@@ -203,7 +210,7 @@ class ForwardModel:
 
     def mu_true(self, state: ContactState, s_pressure: float) -> np.ndarray:
         """Relative reflectance (collected from the sample / from Spectralon), model grid."""
-        model = self.model_for(state.sample_id)
+        model = self.model_for(self.tissue_id(state))
         gap = state.gap_mm
         mu_a, mu_s = self.coefficients_mm(state, s_pressure)
         r_mean = optics.farrell_reflectance(self.probe.pair_distances_mm(gap), mu_a, mu_s, model.n).mean(0)
