@@ -21,10 +21,40 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--report", default=None, metavar="DIR")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override an EvalConfig field")
+    p.add_argument("--area", action="store_true",
+                   help="area scans with randomised regions over the margin scene (docs/margin-map.md); "
+                        "--trials, --seed, --json and --set (AreaEvalConfig fields) apply")
+    p.add_argument("--area-mode", choices=["servo", "scripted"], default=None,
+                   help="--area: servo's raster on a launched twin (default) or a scripted tip through the sim spectrometer")
     p.set_defaults(func=cmd_eval)
 
 
+def cmd_eval_area(args: argparse.Namespace) -> int:
+    """``drs eval --area``: the area campaign, its tables and ``--json FILE``."""
+    import json
+    from pathlib import Path
+
+    from ..area_eval import AreaEvalConfig, area_tables, run_area_campaign
+    from ..evaluation import json_default
+
+    data: dict = {}
+    for name in ("trials", "seed"):
+        if getattr(args, name) is not None:
+            data[name] = getattr(args, name)
+    if args.area_mode:
+        data["mode"] = args.area_mode
+    cfg = from_dict(AreaEvalConfig, apply_overrides(data, args.set))
+    result = run_area_campaign(cfg)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2, sort_keys=True, default=json_default) + "\n")
+    print(area_tables(result))
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
+    if args.area:
+        return cmd_eval_area(args)
     from ..evaluation import (  # heavy: only when evaluating
         CampaignAborted,
         EvalConfig,
