@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from common.errors import ConfigError
 from services.spectro import margin
 from services.spectro.classifier import TissueClassifier
 from services.spectro.config import MarginConfig, RegistrationConfig, SimSpectrometerConfig
@@ -46,7 +47,7 @@ class AreaEvalConfig:
 
     trials: int = 3
     seed: int = 0
-    mode: str = "scripted"
+    mode: str = "servo"
     sample_id: str = "lamb_liver"
     region_mm: list[float] = field(default_factory=lambda: [14.0, 20.0])
     """Range of the region's side (mm, sample frame)."""
@@ -57,6 +58,13 @@ class AreaEvalConfig:
     height_noise_mm: float = 0.2
     """Scripted mode: contact height jitter (1 sigma, mm) along the raster."""
     model_path: str = "models/tissue/classifier.npz"
+    perception: str = "oracle"
+    """Servo mode: ``oracle`` (truth + noise, cameras off: cheap) or ``real`` (the trained networks)."""
+    start_height_mm: float = 15.0
+    """Servo mode: the tip is placed this far above the region's centre before each trial."""
+    trial_timeout_s: float = 300.0
+    run_dir: str = "runs/eval-area"
+    """Where the launched systems run (servo mode) and each trial's map is written."""
     far_mm: float = 2.0
     lifted_mm: float = 3.0
     map: MapConfig = field(default_factory=MapConfig)
@@ -175,7 +183,7 @@ def score_trial(cfg: AreaEvalConfig, m: MarginMap, trial: TrialSpectra, region: 
     from scipy.spatial import cKDTree
 
     stage = np.asarray([b["stage"] for b in trial.bodies])
-    contact = (stage == "scan") & (trial.truth_height_mm <= 0.5)
+    contact = (stage == "scan") & (trial.truth_height_mm <= 0.5) & np.isfinite(trial.truth_xy_mm).all(1)
     # coverage: region cells within 1 mm of an in-contact scan spectrum
     lo, hi = region.min(0), region.max(0)
     gx, gy = np.meshgrid(np.arange(lo[0], hi[0], 0.25), np.arange(lo[1], hi[1], 0.25))
@@ -194,13 +202,14 @@ def score_trial(cfg: AreaEvalConfig, m: MarginMap, trial: TrialSpectra, region: 
               else np.full(len(true_in), np.inf))
     # classification far from the boundary
     pred = model.predict(np.asarray(trial.bodies[0]["wavelength_nm"]), np.asarray([b["mu_drs"] for b in trial.bodies]))
-    truth_label = np.where(inc.inside(trial.truth_xy_mm), margin.TUMOUR_ID, cfg.sample_id)
-    far = contact & (inc.distance_mm(trial.truth_xy_mm) > cfg.far_mm)
+    xy = np.nan_to_num(trial.truth_xy_mm, nan=1e6)  # off the sample: far from everything, not scored
+    truth_label = np.where(inc.inside(xy), margin.TUMOUR_ID, cfg.sample_id)
+    far = contact & (inc.distance_mm(xy) > cfg.far_mm)
     correct = (pred.label == truth_label) & ~pred.ood
     lifted = trial.truth_height_mm >= cfg.lifted_mm
     scan = stage == "scan"
     rows = trial.truth_row
-    lost_rows = {int(k) for k in np.unique(rows[rows >= 0]) if (trial.truth_height_mm[rows == k] > 0.5).mean() > 0.2}
+    lost_rows = {int(k) for k in np.unique(rows[rows >= 0]) if (trial.truth_height_mm[rows == k] > 0.5).mean() > 0.05}
     return {
         "region_mm": np.round(region, 2).tolist(), "area_mm2": polygon_area_mm2(region),
         "spectra": len(trial.bodies), "scan_spectra": int(scan.sum()),
@@ -264,21 +273,41 @@ def run_area_campaign(cfg: AreaEvalConfig) -> dict[str, Any]:
     sim_cfg = replace(SimSpectrometerConfig(), margin=mcfg)
     reg_cfg = RegistrationConfig()
     rng = np.random.default_rng([cfg.seed, 24])
+    regions = [random_region(rng, inc, (cfg.region_mm[0], cfg.region_mm[1])) for _ in range(cfg.trials)]
     rows = []
-    for i in range(cfg.trials):
-        region = random_region(rng, inc, (cfg.region_mm[0], cfg.region_mm[1]))
-        if cfg.mode == "scripted":
+    if cfg.mode == "scripted":
+        for i, region in enumerate(regions):
             trial = scripted_trial(replace(cfg, seed=cfg.seed * 1000 + i), region, rng, sim_cfg, reg_cfg)
-        else:
-            raise NotImplementedError(f"area eval mode {cfg.mode!r}")
-        table = SpectraTable.from_bodies(trial.bodies, cfg.map.stages)
-        m = build_map(table, model, cfg.map)
-        row = score_trial(cfg, m, trial, region, inc, model)
-        log.info("area trial %d: coverage %.3f, boundary median %.2f mm", i, row["coverage"],
-                 float(np.median(row["boundary_err_mm"])) if len(row["boundary_err_mm"]) else float("nan"))
-        rows.append(row)
+            rows.append(_scored(cfg, i, trial, region, inc, model))
+    elif cfg.mode == "servo":
+        from .area_servo import AreaSystem
+
+        with AreaSystem(cfg, cfg.run_dir) as system:
+            scfg = replace(cfg, h_star_mm=system.h_star_mm)
+            for i, region in enumerate(regions):
+                rows.append(_scored(scfg, i, system.trial(i, region), region, inc, model))
+    else:
+        raise ConfigError(f"area eval mode {cfg.mode!r}: want servo or scripted")
     out_rows = [{k: (_brief(v) if isinstance(v, np.ndarray) else v) for k, v in r.items()} for r in rows]
     return {"area": summarise(cfg, rows), "trials": out_rows}
+
+
+def _scored(cfg: AreaEvalConfig, i: int, trial: TrialSpectra, region: np.ndarray, inc: margin.Inclusion,
+            model: TissueClassifier) -> dict[str, Any]:
+    """Map one trial's spectra (as ``drs map`` does), write it to ``run_dir/trial-<i>/`` with the
+    true boundary, and score it against the truth."""
+    from pathlib import Path
+
+    from .map_output import write_map_outputs
+
+    table = SpectraTable.from_bodies(trial.bodies, cfg.map.stages)
+    m = build_map(table, model, cfg.map)
+    out = Path(cfg.run_dir) / f"{cfg.mode}-seed{cfg.seed}" / f"trial-{i}"
+    write_map_outputs(m, out, None, title=f"trial {i}", truth_mm=inc.polyline_mm(1024), region_mm=region)
+    row = score_trial(cfg, m, trial, region, inc, model)
+    log.info("area trial %d: coverage %.3f, boundary median %.2f mm", i, row["coverage"],
+             float(np.median(row["boundary_err_mm"])) if len(row["boundary_err_mm"]) else float("nan"))
+    return row
 
 
 def _brief(a: np.ndarray) -> dict[str, Any]:

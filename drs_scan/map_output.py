@@ -17,7 +17,6 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.colors import ListedColormap  # noqa: E402
 
 from common.mcap_log import McapLog, read_records  # noqa: E402
 
@@ -57,7 +56,8 @@ def _class_rgba(m: MarginMap) -> np.ndarray:
     return rgba
 
 
-def plot_map(m: MarginMap, scene_rgb: np.ndarray | None, path: Path, title: str = "") -> None:
+def plot_map(m: MarginMap, scene_rgb: np.ndarray | None, path: Path, title: str = "",
+             truth_mm: np.ndarray | None = None, region_mm: np.ndarray | None = None) -> None:
     """Left: the class map (alpha = confidence) over the scene image, boundary, path; right: the
     intensity, haemoglobin index and tumour probability in the sample frame."""
     fig, axes = plt.subplots(1, 4, figsize=(20, 5))
@@ -89,6 +89,12 @@ def plot_map(m: MarginMap, scene_rgb: np.ndarray | None, path: Path, title: str 
         ax.plot(*m.points["xy_mm"].T, "-", color="k", lw=0.3, alpha=0.5)
         for ln in m.boundary_mm:
             ax.plot(ln[:, 0], ln[:, 1], "-", color="yellow" if name != "p_tumour" else "k", lw=1.2)
+        if truth_mm is not None:
+            ax.plot(truth_mm[:, 0], truth_mm[:, 1], "--", color="w", lw=0.8)
+        if region_mm is not None:
+            ax.plot(*np.vstack([region_mm, region_mm[:1]]).T, ":", color="c", lw=0.8)
+        ax.set_xlim(ext[0], ext[1])
+        ax.set_ylim(ext[2], ext[3])
         ax.set_title(f"{label} (sample frame, mm)")
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
@@ -158,19 +164,16 @@ def append_to_session(recording: Path, m: MarginMap, png: Path, centre_m: tuple[
     return count
 
 
-def write_map_outputs(m: MarginMap, out_dir: Path, scene_rgb: np.ndarray | None, title: str = "") -> dict[str, Path]:
-    """``map.png``, ``map.npz``, ``boundary.geojson`` in ``out_dir``."""
+def write_map_outputs(m: MarginMap, out_dir: Path, scene_rgb: np.ndarray | None, title: str = "",
+                      truth_mm: np.ndarray | None = None, region_mm: np.ndarray | None = None) -> dict[str, Path]:
+    """``map.png``, ``map.npz``, ``boundary.geojson`` in ``out_dir`` (the evaluation adds the
+    true boundary and the region, dashed, to the figure)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"figure": out_dir / "map.png", "data": out_dir / "map.npz", "boundary": out_dir / "boundary.geojson"}
-    plot_map(m, scene_rgb, paths["figure"], title)
+    plot_map(m, scene_rgb, paths["figure"], title, truth_mm, region_mm)
     save_npz(m, paths["data"])
     paths["boundary"].write_text(json.dumps(m.geojson()) + "\n")
     return paths
-
-
-def class_colormap(classes: list[str]) -> ListedColormap:
-    """Colours of the classes, in order."""
-    return ListedColormap([CLASS_COLOURS.get(c, "#7f7f7f") for c in classes])
 
 
 DEFAULT_MODEL = "models/tissue/classifier.npz"

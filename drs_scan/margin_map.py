@@ -44,6 +44,10 @@ class MapConfig:
     stages: list[str] = field(default_factory=lambda: ["scan"])
     target_class: str = TARGET_CLASS
     level: float = 0.5
+    smooth_mm: float = 0.8
+    """Gaussian (sigma, mm) applied to the tumour probability before the contour: between two
+    raster rows the linear interpolation gives a staircase at the mid-line; smoothing across
+    about half a spacing turns it into a curve through the rows' crossings (0: no smoothing)."""
 
 
 @dataclass
@@ -127,6 +131,19 @@ def _interp(xy: np.ndarray, values: np.ndarray, gx: np.ndarray, gy: np.ndarray) 
         return griddata(xy, values, (gx, gy), method="nearest")
 
 
+def _smooth(z: np.ndarray, sigma_cells: float) -> np.ndarray:
+    """Normalised Gaussian smoothing of a field with empty (NaN) cells (they stay empty)."""
+    from scipy.ndimage import gaussian_filter
+
+    if sigma_cells <= 0:
+        return z
+    ok = np.isfinite(z)
+    num = gaussian_filter(np.where(ok, z, 0.0), sigma_cells, mode="constant")
+    den = gaussian_filter(ok.astype(float), sigma_cells, mode="constant")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ok, num / den, np.nan)
+
+
 def contours(x: np.ndarray, y: np.ndarray, z: np.ndarray, level: float) -> list[np.ndarray]:
     """Iso-lines of ``z`` (ny, nx) on axes ``x``, ``y`` at ``level`` (NaN cells excluded)."""
     import contourpy
@@ -175,7 +192,8 @@ def build_map(table: SpectraTable, model: TissueClassifier, cfg: MapConfig | Non
     for name, arr in fields.items():
         fields[name] = np.where(mask & np.isfinite(arr), arr, np.nan)
     fields["class_index"] = np.where(np.isfinite(fields["class_index"]), fields["class_index"], -1)
-    boundary = contours(gxa, gya, fields["p_tumour"], cfg.level)
+    fields["p_tumour_smooth"] = _smooth(fields["p_tumour"], cfg.smooth_mm / cfg.cell_mm)
+    boundary = contours(gxa, gya, fields["p_tumour_smooth"], cfg.level)
     points = {"xy_mm": table.xy_mm, "tip_px": table.tip_px, "tip_m": table.tip_m, "stamp_ns": table.stamp_ns,
               "class_index": k, "probability": pred.probability, "p_tumour": p_t, "ood": pred.ood,
               "hb_index": hb, "intensity": intensity, "line_id": table.line_id}

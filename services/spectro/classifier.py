@@ -8,7 +8,8 @@ not depend on the scikit-learn version that wrote it):
    (the spectral shape, level-free) and ``log mu_i`` (the level);
 2. standardisation, then PCA (``n_components``);
 3. multinomial logistic regression on the PCA scores: a class and its probability;
-4. OOD: a spectrum is flagged when it is unlike its predicted class: its Mahalanobis distance
+4. OOD: a spectrum is flagged when its predicted class is not tissue (``ood_classes``: ``air``,
+   the probe lifted 2-40 mm, trained as a class of its own), or when it is unlike its predicted class: its Mahalanobis distance
    to that class (PCA space, the class's covariance) or its PCA reconstruction residual exceeds
    that class's threshold, set on the training data (``quantile`` of the class, times
    ``margin``). Catches the probe in air (lifted), specular reflections and tissues not trained on.
@@ -17,7 +18,7 @@ not depend on the scikit-learn version that wrote it):
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +79,8 @@ class TissueClassifier:
     maha_threshold: np.ndarray
     residual_threshold: np.ndarray
     meta: dict[str, Any]
+    ood_classes: list[str] = field(default_factory=list)
+    """Classes that are not tissue (``air``: the probe lifted): predicting one raises the OOD flag."""
 
     def _scores(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         z = (x - self.scale_mean) / self.scale_std
@@ -101,6 +104,7 @@ class TissueClassifier:
         k = p.argmax(1)
         maha = self.class_distances(s)[np.arange(len(k)), k]
         ood = (maha > self.maha_threshold[k]) | (resid > self.residual_threshold[k])
+        ood |= np.isin(np.asarray(self.classes)[k], self.ood_classes)
         return Prediction(np.asarray(self.classes)[k], p[np.arange(len(k)), k], p, ood, maha, resid)
 
     def save(self, path: str | Path) -> Path:
@@ -112,6 +116,7 @@ class TissueClassifier:
                  pca_components=self.pca_components, coef=self.coef, intercept=self.intercept,
                  class_mean=self.class_mean, class_prec=self.class_prec,
                  maha_threshold=self.maha_threshold, residual_threshold=self.residual_threshold,
+                 ood_classes=np.array(self.ood_classes, dtype=str),
                  grid_nm=GRID_NM)
         return path
 
@@ -126,14 +131,16 @@ class TissueClassifier:
                 meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
                 return cls([str(c) for c in a["classes"]], a["scale_mean"], a["scale_std"], a["pca_mean"],
                            a["pca_components"], a["coef"], a["intercept"], a["class_mean"], a["class_prec"],
-                           a["maha_threshold"], a["residual_threshold"], meta)
+                           a["maha_threshold"], a["residual_threshold"], meta,
+                           [str(c) for c in a["ood_classes"]])
         except (OSError, KeyError, ValueError) as exc:
             raise ConfigError(f"cannot read the tissue classifier {path}: {exc} (drs train classifier)") from exc
 
 
 def fit(x: np.ndarray, y: np.ndarray, *, n_components: int = 12, c: float = 1.0, quantile: float = 0.995,
-        margin: float = 1.5, seed: int = 0) -> TissueClassifier:
-    """Fit the pipeline on features ``x`` (N, F) with class names ``y`` (N,)."""
+        margin: float = 1.5, seed: int = 0, ood_classes: tuple[str, ...] = ()) -> TissueClassifier:
+    """Fit the pipeline on features ``x`` (N, F) with class names ``y`` (N,); ``ood_classes``
+    are trained like the others but flag OOD when predicted."""
     from sklearn.decomposition import PCA
     from sklearn.linear_model import LogisticRegression
     from sklearn.preprocessing import StandardScaler
@@ -158,4 +165,5 @@ def fit(x: np.ndarray, y: np.ndarray, *, n_components: int = 12, c: float = 1.0,
     dist = model.class_distances(s)
     model.maha_threshold = np.array([np.quantile(dist[yi == k, k], quantile) * margin for k in range(len(classes))])
     model.residual_threshold = np.array([np.quantile(resid[yi == k], quantile) * margin for k in range(len(classes))])
+    model.ood_classes = [cl for cl in classes if cl in ood_classes]
     return model

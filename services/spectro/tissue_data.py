@@ -30,6 +30,8 @@ log = logging.getLogger(__name__)
 TISSUES = ("liver_phantom", "stomach_phantom", "rump_steak", "lamb_liver", margin.TUMOUR_ID)
 TRAIN_SEEDS = (101, 102, 103, 104, 105)
 TEST_SEEDS = (201,)
+AIR = "air"
+"""Class of the lifted probe (2-40 mm above the tissue): not tissue, so it raises the OOD flag."""
 HALF_MM = 33.0
 """Surface points are drawn within this half-width of the sample centre (blocks are 70 mm)."""
 
@@ -50,7 +52,10 @@ class DataConfig:
     force_n: tuple[float, float] = (0.001, 1.0)
     """Contact force range, drawn log-uniformly (the soft livers see a few 10 mN at servo's contact)."""
     lifted_mm: tuple[float, float] = (3.0, 30.0)
-    lifted_per_tissue: int = 120
+    """Heights of the lifted spectra of the test sets (OOD recall)."""
+    air_mm: tuple[float, float] = (2.0, 40.0)
+    """Heights of the lifted spectra of the training set (class ``air``)."""
+    lifted_per_tissue: int = 200
     unknown: int = 200
 
 
@@ -68,7 +73,7 @@ def _point(rng: np.random.Generator, tissue: str, inc: margin.Inclusion) -> tupl
     raise RuntimeError(f"no surface point found for {tissue}")
 
 
-def generate(seeds: tuple[int, ...], cfg: DataConfig, rng_seed: int = 0) -> dict[str, np.ndarray]:
+def generate(seeds: tuple[int, ...], cfg: DataConfig, rng_seed: int = 0, *, training: bool = False) -> dict[str, np.ndarray]:
     """Spectra and labels: ``mu`` (N, C), ``wavelength_nm``, ``label``, ``kind`` (``contact`` |
     ``lifted`` | ``unknown``), ``height_mm``, ``force_n``, ``xy_mm``, ``sim_seed``."""
     rng = np.random.default_rng(rng_seed)
@@ -100,7 +105,8 @@ def generate(seeds: tuple[int, ...], cfg: DataConfig, rng_seed: int = 0) -> dict
                 add(cs, sample, tissue, "contact", h, f, xy, seed)
             for _ in range(max(1, cfg.lifted_per_tissue // len(seeds))):
                 sample, xy = _point(rng, tissue, inc)
-                add(cs, sample, tissue, "lifted", float(rng.uniform(*cfg.lifted_mm)), 0.0, xy, seed)
+                h = float(rng.uniform(*(cfg.air_mm if training else cfg.lifted_mm)))
+                add(cs, sample, tissue, "lifted", h, 0.0, xy, seed)
         for _ in range(max(1, cfg.unknown // len(seeds))):
             sample = "unknown_fat" if rng.random() < 0.5 else ""
             h = float(rng.uniform(-2.0, 0.0))
@@ -116,7 +122,8 @@ def evaluate(model: TissueClassifier, data: dict[str, np.ndarray]) -> dict[str, 
     pred = model.predict(data["wavelength_nm"], data["mu"])
     contact = data["kind"] == "contact"
     correct = pred.label == data["label"]
-    per_class = {c: float(correct[contact & (data["label"] == c)].mean()) for c in model.classes}
+    per_class = {c: float(correct[contact & (data["label"] == c)].mean()) for c in model.classes
+                 if c not in model.ood_classes}
     lifted = data["kind"] == "lifted"
     h = data["height_mm"]
     return {
@@ -135,20 +142,22 @@ def train(out: str | Path, cfg: DataConfig | None = None, *, n_components: int =
     """Generate training and test spectra, fit, score; write ``out`` (``.npz``) and its ``.json``."""
     cfg = cfg or DataConfig()
     t0 = time.monotonic()
-    train_data = generate(TRAIN_SEEDS, cfg, rng_seed=1)
+    train_data = generate(TRAIN_SEEDS, cfg, rng_seed=1, training=True)
     test_data = generate(TEST_SEEDS, replace(cfg, per_tissue=cfg.per_tissue // 2), rng_seed=2)
     t_gen = time.monotonic() - t0
     contact = train_data["kind"] == "contact"
-    x = features(train_data["wavelength_nm"], train_data["mu"][contact])
-    model = fit(x, train_data["label"][contact], n_components=n_components)
+    use = contact | (train_data["kind"] == "lifted")
+    labels = np.where(contact, train_data["label"], AIR)[use]
+    x = features(train_data["wavelength_nm"], train_data["mu"][use])
+    model = fit(x, labels, n_components=n_components, ood_classes=(AIR,))
     metrics = {
         "train": evaluate(model, train_data),
         "test": evaluate(model, test_data),
         "classes": model.classes,
         "sim_seeds": {"train": list(TRAIN_SEEDS), "test": list(TEST_SEEDS)},
         "pipeline": f"log-spectrum on {len(features(train_data['wavelength_nm'], train_data['mu'][:1])[0])} features"
-                    f" -> StandardScaler -> PCA({n_components}) -> LogisticRegression; OOD: Mahalanobis"
-                    " to the predicted class and PCA residual, thresholds per class at its 99.5 % training"
+                    f" -> StandardScaler -> PCA({n_components}) -> LogisticRegression (tissues + air); OOD: class air,"
+                    " or Mahalanobis to the predicted class and PCA residual, thresholds per class at its 99.5 % training"
                     " quantile x 1.5",
         "thresholds": {c: {"mahalanobis": float(model.maha_threshold[i]), "residual": float(model.residual_threshold[i])}
                        for i, c in enumerate(model.classes)},
