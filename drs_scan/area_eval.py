@@ -153,8 +153,9 @@ def scripted_trial(cfg: AreaEvalConfig, region: np.ndarray, rng: np.random.Gener
         seg = np.linspace(row[0], row[1], max(2, int(np.linalg.norm(row[1] - row[0]) / step) + 1))
         path += [(p[0], p[1], 0.0, "scan", k) for p in seg]
         prev = row[1]
+    end = rows[-1][1]
     for h in np.arange(step, 30.0, step):
-        path.append((prev[0], prev[1], float(h), "lift", -1))
+        path.append((end[0], end[1], float(h), "lift", -1))
     bodies, xy, hs, rws = [], [], [], []
     z0 = 0.07  # nominal contact plane (m): the registration needs a tip z, the map only its spread
     for i, (x, y, h, stage, k) in enumerate(path):
@@ -301,7 +302,9 @@ def _scored(cfg: AreaEvalConfig, i: int, trial: TrialSpectra, region: np.ndarray
     from .map_output import write_map_outputs
 
     table = SpectraTable.from_bodies(trial.bodies, cfg.map.stages)
-    m = build_map(table, model, cfg.map)
+    reg = RegistrationConfig()
+    cx, cy, _ = reg.samples[cfg.sample_id]
+    m = build_map(table, model, cfg.map, Registrar(reg).camera, (cx, cy))
     out = Path(cfg.run_dir) / f"{cfg.mode}-seed{cfg.seed}" / f"trial-{i}"
     write_map_outputs(m, out, None, title=f"trial {i}", truth_mm=inc.polyline_mm(1024), region_mm=region)
     row = score_trial(cfg, m, trial, region, inc, model)
@@ -326,7 +329,8 @@ def area_tables(result: dict[str, Any]) -> str:
              f"| coverage (within 1 mm, {a['spacing_mm']} mm spacing) | >= 0.95 | {f(a['coverage'])} |",
              f"| boundary error median (mm) | <= 1.0 | {f(a['boundary_err_mm']['median'], 2)} |",
              f"| boundary error p90 (mm) | <= 2.0 | {f(a['boundary_err_mm']['p90'], 2)} |",
-             f"| class accuracy > 2 mm from the boundary | >= 0.95 | {f(a['class_accuracy_far'])} (n={a['far_spectra']}) |",
+             f"| class accuracy > 2 mm from the boundary | >= 0.95 | {f(a['class_accuracy_far'])} "
+             f"(n={a['far_spectra']}) |",
              f"| OOD recall, lifted >= 3 mm | >= 0.95 | {f(a['ood_recall'])} (n={a['lifted_spectra']}) |",
              f"| height error median (mm) | <= 0.5 | {f(a['height_err_mm']['median'], 2)} |",
              f"| lines with contact lost | 0 | {a['contact_lost_lines']} of {a['lines']} |",

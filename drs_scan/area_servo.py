@@ -35,8 +35,8 @@ class AreaSystem:
     def __init__(self, cfg: AreaEvalConfig, run_dir: str = "runs/eval-area") -> None:
         ecfg = EvalConfig(perception=cfg.perception, run_dir=run_dir, seed=cfg.seed)
         self.sys = System(ecfg, f"area-seed{cfg.seed}")
-        self.sys.lcfg.extra_args["spectro"] = f"--set sim.margin.enabled=true --set sim.margin.sample_id={cfg.sample_id}" \
-                                              f" --set sim.seed={cfg.seed}"
+        self.sys.lcfg.extra_args["spectro"] = (f"--set sim.margin.enabled=true --set sim.seed={cfg.seed}"
+                                               f" --set sim.margin.sample_id={cfg.sample_id}")
         self.cfg = cfg
         self.h_star_mm = h_star_of(servo_config(), cfg.sample_id)
 

@@ -65,10 +65,10 @@ def plot_map(m: MarginMap, scene_rgb: np.ndarray | None, path: Path, title: str 
     if scene_rgb is not None:
         ax.imshow(scene_rgb)
     if m.grid_px is not None:
-        rgba = _class_rgba(m)
-        gp = m.grid_px
-        ax.pcolormesh(gp[..., 0], gp[..., 1], np.zeros(gp.shape[:2]), color=rgba.reshape(-1, 4), shading="nearest",
-                      rasterized=True)
+        rgba = _class_rgba(m).reshape(-1, 4)
+        gp = m.grid_px.reshape(-1, 2)
+        show = (rgba[:, 3] > 0) & np.isfinite(gp).all(1)
+        ax.scatter(gp[show, 0], gp[show, 1], c=rgba[show], s=1.0, marker="s", linewidths=0, rasterized=True)
         px = m.points["tip_px"]
         ax.plot(px[:, 0], px[:, 1], "-", color="white", lw=0.5, alpha=0.8, label="scanned path")
         for i, ln in enumerate(m.boundary_px):

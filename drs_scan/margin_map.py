@@ -76,7 +76,8 @@ class SpectraTable:
         use = [b for b in use if b["sample_frame"] == frame]
         wl = np.asarray(use[0]["wavelength_nm"], float)
         px = [b["tip_px"] if len(b.get("tip_px", [])) == 2 else [np.nan, np.nan] for b in use]
-        return cls(wl, np.asarray([b["mu_drs"] for b in use], float), np.asarray([b["surface_xy_mm"] for b in use], float),
+        return cls(wl, np.asarray([b["mu_drs"] for b in use], float),
+                   np.asarray([b["surface_xy_mm"] for b in use], float),
                    np.asarray([b["tip_pos_m"] for b in use], float), np.asarray(px, float),
                    np.asarray([b["stamp_ns"] for b in use], np.int64), np.asarray([b["stage"] for b in use]),
                    np.asarray([b.get("line_id", "") for b in use]), frame)

@@ -25,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="area scans with randomised regions over the margin scene (docs/margin-map.md); "
                         "--trials, --seed, --json and --set (AreaEvalConfig fields) apply")
     p.add_argument("--area-mode", choices=["servo", "scripted"], default=None,
-                   help="--area: servo's raster on a launched twin (default) or a scripted tip through the sim spectrometer")
+                   help="--area: servo's raster on a launched twin (default) or a scripted tip through the "
+                        "sim spectrometer")
     p.set_defaults(func=cmd_eval)
 
 

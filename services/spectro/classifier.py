@@ -9,9 +9,9 @@ not depend on the scikit-learn version that wrote it):
 2. standardisation, then PCA (``n_components``);
 3. multinomial logistic regression on the PCA scores: a class and its probability;
 4. OOD: a spectrum is flagged when its predicted class is not tissue (``ood_classes``: ``air``,
-   the probe lifted 2-40 mm, trained as a class of its own), or when it is unlike its predicted class: its Mahalanobis distance
-   to that class (PCA space, the class's covariance) or its PCA reconstruction residual exceeds
-   that class's threshold, set on the training data (``quantile`` of the class, times
+   the probe lifted 2-40 mm, trained as a class of its own), or when it is unlike its predicted
+   class: its Mahalanobis distance to that class (PCA space, the class's covariance) or its PCA
+   reconstruction residual exceeds that class's threshold, set on the training data (``quantile`` of the class, times
    ``margin``). Catches the probe in air (lifted), specular reflections and tissues not trained on.
 """
 

@@ -73,14 +73,16 @@ def _point(rng: np.random.Generator, tissue: str, inc: margin.Inclusion) -> tupl
     raise RuntimeError(f"no surface point found for {tissue}")
 
 
-def generate(seeds: tuple[int, ...], cfg: DataConfig, rng_seed: int = 0, *, training: bool = False) -> dict[str, np.ndarray]:
+def generate(seeds: tuple[int, ...], cfg: DataConfig, rng_seed: int = 0, *,
+             training: bool = False) -> dict[str, np.ndarray]:
     """Spectra and labels: ``mu`` (N, C), ``wavelength_nm``, ``label``, ``kind`` (``contact`` |
     ``lifted`` | ``unknown``), ``height_mm``, ``force_n``, ``xy_mm``, ``sim_seed``."""
     rng = np.random.default_rng(rng_seed)
     rows: dict[str, list[Any]] = {k: [] for k in ("mu", "label", "kind", "height_mm", "force_n", "xy_mm", "sim_seed")}
     wl = None
 
-    def add(cs: Any, sample: str, label: str, kind: str, h: float, f: float, xy: tuple[float, float], seed: int) -> None:
+    def add(cs: Any, sample: str, label: str, kind: str, h: float, f: float, xy: tuple[float, float],
+            seed: int) -> None:
         p = cs.spectrum(sample, h, f, xy)
         rows["mu"].append(p.mu_drs[0])
         for k, v in (("label", label), ("kind", kind), ("height_mm", h), ("force_n", f), ("xy_mm", xy),
@@ -127,7 +129,8 @@ def evaluate(model: TissueClassifier, data: dict[str, np.ndarray]) -> dict[str, 
     lifted = data["kind"] == "lifted"
     h = data["height_mm"]
     return {
-        "n": {"contact": int(contact.sum()), "lifted": int(lifted.sum()), "unknown": int((data["kind"] == "unknown").sum())},
+        "n": {"contact": int(contact.sum()), "lifted": int(lifted.sum()),
+              "unknown": int((data["kind"] == "unknown").sum())},
         "accuracy": float(correct[contact].mean()),
         "accuracy_not_ood": float((correct & ~pred.ood)[contact].mean()),
         "accuracy_per_class": per_class,
@@ -138,7 +141,8 @@ def evaluate(model: TissueClassifier, data: dict[str, np.ndarray]) -> dict[str, 
     }
 
 
-def train(out: str | Path, cfg: DataConfig | None = None, *, n_components: int = 12, command: str = "") -> dict[str, Any]:
+def train(out: str | Path, cfg: DataConfig | None = None, *, n_components: int = 12,
+          command: str = "") -> dict[str, Any]:
     """Generate training and test spectra, fit, score; write ``out`` (``.npz``) and its ``.json``."""
     cfg = cfg or DataConfig()
     t0 = time.monotonic()
@@ -157,10 +161,10 @@ def train(out: str | Path, cfg: DataConfig | None = None, *, n_components: int =
         "sim_seeds": {"train": list(TRAIN_SEEDS), "test": list(TEST_SEEDS)},
         "pipeline": f"log-spectrum on {len(features(train_data['wavelength_nm'], train_data['mu'][:1])[0])} features"
                     f" -> StandardScaler -> PCA({n_components}) -> LogisticRegression (tissues + air); OOD: class air,"
-                    " or Mahalanobis to the predicted class and PCA residual, thresholds per class at its 99.5 % training"
-                    " quantile x 1.5",
-        "thresholds": {c: {"mahalanobis": float(model.maha_threshold[i]), "residual": float(model.residual_threshold[i])}
-                       for i, c in enumerate(model.classes)},
+                    " or Mahalanobis to the predicted class and PCA residual, thresholds per class at"
+                    " its 99.5 % training quantile x 1.5",
+        "thresholds": {c: {"mahalanobis": float(model.maha_threshold[i]),
+                           "residual": float(model.residual_threshold[i])} for i, c in enumerate(model.classes)},
         "data": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
         "generate_s": round(t_gen, 1),
         "total_s": round(time.monotonic() - t0, 1),

@@ -11,10 +11,10 @@ import pytest
 from common.codec import decode, encode
 from common.errors import ConfigError
 from common.schemas import Spectrum
+from drs_scan.margin_map import hb_index
 from services.servo.camera import PinholeCamera
 from services.spectro import margin
 from services.spectro.config import MarginConfig, RegistrationConfig, SimSpectrometerConfig
-from drs_scan.margin_map import hb_index
 from services.spectro.registration import Registrar, SceneCamera
 from services.spectro.scenarios import calibrated_sim
 
