@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -266,8 +267,10 @@ def _q(a: np.ndarray, q: float) -> float | None:
     return float(np.quantile(a, q)) if len(a) else None
 
 
-def run_area_campaign(cfg: AreaEvalConfig) -> dict[str, Any]:
-    """Run the campaign; returns ``{"area": summary, "trials": rows}`` (rows JSON-friendly)."""
+def run_area_campaign(cfg: AreaEvalConfig,
+                      progress: Callable[[dict[str, Any]], object] | None = None) -> dict[str, Any]:
+    """Run the campaign; returns ``{"area": summary, "trials": rows}`` (rows JSON-friendly).
+    ``progress`` gets the same for the trials done so far after each trial."""
     model = TissueClassifier.load(cfg.model_path)
     mcfg = replace(MarginConfig(), enabled=True, sample_id=cfg.sample_id)
     inc = margin.Inclusion.from_config(mcfg)
@@ -275,20 +278,30 @@ def run_area_campaign(cfg: AreaEvalConfig) -> dict[str, Any]:
     reg_cfg = RegistrationConfig()
     rng = np.random.default_rng([cfg.seed, 24])
     regions = [random_region(rng, inc, (cfg.region_mm[0], cfg.region_mm[1])) for _ in range(cfg.trials)]
-    rows = []
+    rows: list[dict[str, Any]] = []
+
+    def done(row: dict[str, Any]) -> None:
+        rows.append(row)
+        if progress is not None:
+            progress(_result(cfg, rows))
+
     if cfg.mode == "scripted":
         for i, region in enumerate(regions):
             trial = scripted_trial(replace(cfg, seed=cfg.seed * 1000 + i), region, rng, sim_cfg, reg_cfg)
-            rows.append(_scored(cfg, i, trial, region, inc, model))
+            done(_scored(cfg, i, trial, region, inc, model))
     elif cfg.mode == "servo":
         from .area_servo import AreaSystem
 
         with AreaSystem(cfg, cfg.run_dir) as system:
             scfg = replace(cfg, h_star_mm=system.h_star_mm)
             for i, region in enumerate(regions):
-                rows.append(_scored(scfg, i, system.trial(i, region), region, inc, model))
+                done(_scored(scfg, i, system.trial(i, region), region, inc, model))
     else:
         raise ConfigError(f"area eval mode {cfg.mode!r}: want servo or scripted")
+    return _result(cfg, rows)
+
+
+def _result(cfg: AreaEvalConfig, rows: list[dict[str, Any]]) -> dict[str, Any]:
     out_rows = [{k: (_brief(v) if isinstance(v, np.ndarray) else v) for k, v in r.items()} for r in rows]
     return {"area": summarise(cfg, rows), "trials": out_rows}
 

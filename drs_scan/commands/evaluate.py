@@ -45,10 +45,14 @@ def cmd_eval_area(args: argparse.Namespace) -> int:
     if args.area_mode:
         data["mode"] = args.area_mode
     cfg = from_dict(AreaEvalConfig, apply_overrides(data, args.set))
-    result = run_area_campaign(cfg)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=2, sort_keys=True, default=json_default) + "\n")
+
+    def write(result: dict) -> None:  # after every trial: a cut-short campaign keeps what it measured
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(result, indent=2, sort_keys=True, default=json_default) + "\n")
+
+    result = run_area_campaign(cfg, progress=write)
+    write(result)
     print(area_tables(result))
     return 0
 
