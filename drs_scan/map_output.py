@@ -195,7 +195,7 @@ def map_session(recording: str | Path, out_dir: str | Path, *, model_path: str |
     recording = Path(recording)
     session = load_session(recording)
     cfg = cfg or MapConfig()
-    table = SpectraTable.from_bodies(session.topic("drs/spectro/spectrum"), cfg.stages)
+    table = SpectraTable.from_bodies(session.topic("drs/spectro/spectrum"), cfg.stages, cfg.line_ids)
     reg = Registrar(load_config(SpectroConfig, launch.DEPLOY / "spectro.yaml").registration)
     spec = reg.cfg.samples.get(table.sample_frame)
     centre = (spec[0], spec[1]) if spec else None

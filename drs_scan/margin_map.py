@@ -42,6 +42,8 @@ class MapConfig:
     """Cells farther than this from every used spectrum are left empty (2 mm spacing: ~0.8 spacing)."""
     pad_mm: float = 1.0
     stages: list[str] = field(default_factory=lambda: ["scan"])
+    line_ids: list[str] = field(default_factory=list)
+    """Only the spectra of these targets (area ids); empty: every target of the session."""
     target_class: str = TARGET_CLASS
     level: float = 0.5
     smooth_mm: float = 0.8
@@ -65,10 +67,12 @@ class SpectraTable:
     sample_frame: str
 
     @classmethod
-    def from_bodies(cls, bodies: list[dict[str, Any]], stages: list[str] | None = None) -> SpectraTable:
-        """From recorded spectrum bodies (JSON dicts) of one sample frame (the most common one)."""
+    def from_bodies(cls, bodies: list[dict[str, Any]], stages: list[str] | None = None,
+                    line_ids: list[str] | None = None) -> SpectraTable:
+        """From recorded spectrum bodies (JSON dicts) of one sample frame (the most common one),
+        in ``stages`` and of ``line_ids`` (empty: any)."""
         use = [b for b in bodies if b.get("sample_frame") and len(b.get("surface_xy_mm", [])) == 2
-               and (not stages or b.get("stage") in stages)]
+               and (not stages or b.get("stage") in stages) and (not line_ids or b.get("line_id") in line_ids)]
         if not use:
             raise MapError("no registered spectra (sample frame and surface point) in the selected stages")
         frames, counts = np.unique([b["sample_frame"] for b in use], return_counts=True)

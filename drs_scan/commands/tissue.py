@@ -33,7 +33,8 @@ def cmd_map(args: argparse.Namespace) -> int:
     from ..map_output import map_session
     from ..margin_map import MapConfig
 
-    cfg = MapConfig(cell_mm=args.cell_mm, mask_mm=args.mask_mm, stages=args.stage or ["scan"])
+    cfg = MapConfig(cell_mm=args.cell_mm, mask_mm=args.mask_mm, stages=args.stage or ["scan"],
+                    line_ids=args.line_id or [])
     m, paths = map_session(args.recording, args.out, model_path=args.model, cfg=cfg, write_mcap=not args.no_mcap)
     n = len(m.points["ood"])
     print(f"drs: map of {n} spectra on {m.sample_frame} ({int(m.points['ood'].sum())} OOD), "
@@ -60,5 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cell-mm", type=float, default=0.25, help="grid cell (sample frame, mm)")
     p.add_argument("--mask-mm", type=float, default=1.6, help="leave cells farther than this from a spectrum empty")
     p.add_argument("--stage", action="append", default=None, help="stages of the spectra to map (default scan)")
+    p.add_argument("--line-id", action="append", default=None,
+                   help="map only this target's spectra (an area id; repeatable; default: all)")
     p.add_argument("--no-mcap", action="store_true", help="do not write the map into the recording")
     p.set_defaults(func=cmd_map)
