@@ -211,7 +211,7 @@ def score_trial(cfg: AreaEvalConfig, m: MarginMap, trial: TrialSpectra, region: 
     lifted = trial.truth_height_mm >= cfg.lifted_mm
     scan = stage == "scan"
     rows = trial.truth_row
-    lost_rows = {int(k) for k in np.unique(rows[rows >= 0]) if (trial.truth_height_mm[rows == k] > 0.5).mean() > 0.05}
+    lost_rows = {int(k) for k in np.unique(rows[rows >= 0]) if (trial.truth_height_mm[rows == k] > 0.5).any()}
     return {
         "region_mm": np.round(region, 2).tolist(), "area_mm2": polygon_area_mm2(region),
         "spectra": len(trial.bodies), "scan_spectra": int(scan.sum()),

@@ -24,9 +24,8 @@ from .trials import TrialConfig, TrialRunner
 log = logging.getLogger(__name__)
 
 LOST_MM = 0.5
-"""A row's contact counts as lost where the tip is this far above the contact plane (mm) ..."""
-LOST_FRACTION = 0.05
-"""... for more than this share of the row."""
+"""A row's contact counts as lost where the tip rises this far above the contact plane (mm) at
+any of the row's truth samples (as :func:`drs_scan.area_trials.score_area` counts it)."""
 
 
 class AreaSystem:
@@ -95,11 +94,11 @@ def _trial_spectra(spectra: list[Spectrum], truth: list[SimTruth], statuses: lis
         h.append(tr.contact_height_mm)
         j = int(np.searchsorted(s_ns, sp.stamp_ns, side="right")) - 1
         row.append(int(rows[j]) if j >= 0 else -1)
-    # contact lost on a row: the tip more than LOST_MM above the contact plane for more than
-    # LOST_FRACTION of the row's truth samples (h* = 0 is the plane where the contact flag flickers)
+    # contact lost on a row: the tip more than LOST_MM above the contact plane at any of the row's
+    # truth samples (not the contact flag: it flickers at h* = 0)
     truth_rows = rows[np.clip(np.searchsorted(s_ns, t_ns, side="right") - 1, 0, len(rows) - 1)]
     above = np.asarray([t.contact_height_mm for t in truth]) > LOST_MM
-    lost = sum(1 for k in np.unique(truth_rows[truth_rows >= 0]) if above[truth_rows == k].mean() > LOST_FRACTION)
+    lost = sum(1 for k in np.unique(truth_rows[truth_rows >= 0]) if above[truth_rows == k].any())
     robot_s = (final.stamp_ns - statuses[0].stamp_ns) / 1e9 if statuses else 0.0
     extra: dict[str, Any] = {"final_stage": final.stage, "final_reason": final.reason, "contact_lost_rows": lost,
                              "h_star_mm": h_star_mm}
