@@ -113,3 +113,33 @@ def test_registered_spectrum_round_trips_the_codec():
     back = decode(encode(s), Spectrum)
     assert back.tip_px == [100.0, 200.0] and back.sample_frame == "lamb_liver" and back.surface_xy_mm == [1.0, 2.0]
     assert Spectrum.VERSION == 2
+
+
+def test_service_registers_every_spectrum_from_robot_state_only(spectro_cfg):
+    from common.keys import Keys
+    from common.schemas import ServoStatus
+    from tests.unit.spectro.test_service import Rig, _state
+
+    keys = Keys()
+    cfg = replace(spectro_cfg, registration=replace(spectro_cfg.registration,
+                                                    camera_model_path="models/jacobian/analytic.npz"))
+    rig = Rig(cfg)
+    try:
+        rig.calibrate()
+        tip = (0.645 + 0.004, -0.045 + 0.001, 0.07)
+        for i in range(100):  # 1 s at 100 Hz, no simulation truth at all
+            t_ns = i * 10_000_000
+            if i % 10 == 0:
+                rig.peer.publish(keys.servo_status, ServoStatus(t_ns, i, "scan", "a1"))
+            rig.peer.publish(keys.robot_state, _state(t_ns, tip=tip))
+            rig.svc.poll_once(0.0)
+        got = rig.received()
+        assert len(got) == 20
+        cam = SceneCamera.load("models/jacobian/analytic.npz")
+        for s in got:
+            assert s.sample_frame == "lamb_liver"
+            np.testing.assert_allclose(s.surface_xy_mm, [4.0, 1.0], atol=1e-6)
+            np.testing.assert_allclose(s.tip_px, cam.project(np.asarray(tip))[0], atol=1e-6)
+            assert s.tip_px_sigma > 0 and s.surface_sigma_mm > 0
+    finally:
+        rig.svc.close()
