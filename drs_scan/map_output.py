@@ -70,7 +70,8 @@ def plot_map(m: MarginMap, scene_rgb: np.ndarray | None, path: Path, title: str 
         show = (rgba[:, 3] > 0) & np.isfinite(gp).all(1)
         ax.scatter(gp[show, 0], gp[show, 1], c=rgba[show], s=1.0, marker="s", linewidths=0, rasterized=True)
         px = m.points["tip_px"]
-        ax.plot(px[:, 0], px[:, 1], "-", color="white", lw=0.5, alpha=0.8, label="scanned path")
+        ax.plot(px[:, 0], px[:, 1], "-", color="white" if scene_rgb is not None else "0.3", lw=0.5, alpha=0.8,
+                label="scanned path")
         for i, ln in enumerate(m.boundary_px):
             ax.plot(ln[:, 0], ln[:, 1], "-", color="yellow", lw=1.5, label="boundary (p=0.5)" if i == 0 else None)
         finite = px[np.isfinite(px).all(1)]
