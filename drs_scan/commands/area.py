@@ -14,6 +14,7 @@ import json
 import sys
 import time
 import uuid
+from pathlib import Path
 from typing import Any
 
 from ._bench_registry import add_bench, emit_json
@@ -96,8 +97,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     logging.getLogger("services").setLevel(logging.WARNING)
     cfg = AreaBenchConfig(trials=args.trials, seed=args.seed, size_mm=(args.size_mm[0], args.size_mm[1]),
                           spacing_mm=args.spacing_mm, speed_mm_s=args.speed_mm_s)
-    out = area_benchmark(cfg)
-    out["command"] = "drs " + " ".join(sys.argv[1:])
+    if args.samples:
+        cfg.samples = list(args.samples)
+    command = "drs " + " ".join(sys.argv[1:])
+
+    def save(partial: dict[str, Any]) -> None:  # after every trial: a cut-short run keeps what it measured
+        if args.json:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps({**partial, "command": command}, indent=2, sort_keys=True) + "\n")
+
+    out = area_benchmark(cfg, save)
+    out["command"] = command
     emit_json(out, args.json)
     return 0 if out["done"] == out["trials"] else 1
 
@@ -122,7 +132,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     b = add_bench(sub, "area", "area scans on the twin (oracle perception): cm²/min, coverage, contact", cmd_bench)
     b.add_argument("--trials", type=int, default=4, help="one region per trial, cycling through the samples")
-    b.add_argument("--seed", type=int, default=1)
+    b.add_argument("--seed", type=int, default=2, help="regions' seed (1 was used for tuning)")
+    b.add_argument("--samples", nargs="+", default=None, help="samples, cycled (default: all four)")
     b.add_argument("--size-mm", type=float, nargs=2, default=[20.0, 15.0], metavar=("X", "Y"))
     b.add_argument("--spacing-mm", type=float, default=2.0)
     b.add_argument("--speed-mm-s", type=float, default=5.0)

@@ -75,7 +75,7 @@ def test_pixels_and_plane_round_trip() -> None:
 def test_a_rectangle_is_one_pass_of_evenly_spaced_rows_covering_it() -> None:
     r = plan(region_px(rect()), 2.0)
     assert len(r.passes) == 1 and r.rows >= 5
-    assert r.spacing_mm <= 2.0 + 1e-9
+    assert r.spacing_mm <= 2.0 - 2 * AreaConfig().tracking_margin_mm + 1e-9  # room for tracking errors
     rows = r.passes[0].segment_rows
     assert [x for x in rows if x >= 0] == list(range(r.rows))  # rows in order, joined in contact
     assert all(x == -1 for x in rows[1::2])  # row, join, row, join, ...
@@ -91,7 +91,7 @@ def test_view_rows_run_along_the_sight_line_and_long_rows_along_the_longest_exte
     seg = view.passes[0].points_xy_m[1] - view.passes[0].points_xy_m[0]
     sight = np.array([0.6, 0.0]) - CAM.position_m[:2]
     assert abs(seg @ sight) / np.linalg.norm(seg) / np.linalg.norm(sight) > 0.99
-    assert long.rows == 4 and view.rows >= 15  # 8 mm across vs 30 mm across
+    assert long.rows == 5 and view.rows >= 17  # 8 mm across vs 30 mm across, rows <= 1.7 mm apart
 
 
 def test_a_u_shaped_region_is_covered_and_its_path_stays_inside() -> None:
@@ -156,6 +156,7 @@ def test_any_simple_region_is_covered_within_half_a_spacing_by_a_path_inside_it(
 
 @pytest.mark.parametrize("poly, spacing, speed, refusal", [
     ([[300, 200], [340, 200]], 2.0, 5.0, Refusal.BAD_POLYGON),
+    ([[300 + 20 * np.cos(a), 240 + 20 * np.sin(a)] for a in np.linspace(0, 6, 65)], 2.0, 5.0, Refusal.BAD_POLYGON),
     ([[300, 200], [340, 200], [340, 200], [300, 230]], 2.0, 5.0, Refusal.BAD_POLYGON),
     ([[300, 200], [float("nan"), 200], [300, 230]], 2.0, 5.0, Refusal.BAD_POLYGON),
     ([[300, 200], [340, 230], [340, 200], [300, 230]], 2.0, 5.0, Refusal.SELF_CROSSING),  # a bow tie
@@ -293,3 +294,15 @@ def test_the_service_publishes_the_plan_reports_progress_and_refuses_with_the_re
     bad = [s for s in rig.statuses if "svc-c" in s.reason]
     assert bad and bad[-1].refusal == Refusal.BAD_POLYGON and "at least 3 vertices" in bad[-1].reason
     rig.svc.close()
+
+
+def test_losing_the_features_mid_raster_aborts_the_area_with_its_progress_kept() -> None:
+    poly = rect(w=0.010, h=0.008)
+    plant = FakePlant(PlantConfig(seed=5, start_pos_m=[poly[0][0], poly[0][1], 0.11], drop_light_after_s=8.0))
+    ctl = make_controller(plant)
+    poly_px = plane_to_pixels(plant.camera, np.asarray(poly), plant.cfg.surface_z_m).tolist()
+    trace = closed_loop.run(ctl, plant, AreaTarget(poly_px, 2.0, 5.0, "area-lost"), 30.0)
+    assert trace.stage[-1] == Stage.ABORTED and "lost" in ctl.reason, ctl.reason
+    assert Stage.RETRACT in trace.stage  # retracted before the abort was final
+    st = ctl.status(0)
+    assert 0.0 < st.area_done < 1.0 and st.rows >= 5 and st.row == -1
