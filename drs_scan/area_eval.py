@@ -37,6 +37,7 @@ from services.spectro.classifier import TissueClassifier
 from services.spectro.config import MarginConfig, RegistrationConfig, SimSpectrometerConfig
 from services.spectro.registration import Registrar
 
+from .area_trials import inside_polygon
 from .margin_map import MapConfig, MarginMap, SpectraTable, build_map
 
 log = logging.getLogger(__name__)
@@ -83,13 +84,6 @@ def random_region(rng: np.random.Generator, inc: margin.Inclusion, size_mm: tupl
     corners = np.array([[-a, -b], [a, -b], [a, b], [-a, b]]) * rng.uniform(0.85, 1.0, (4, 1))
     rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
     return c + corners @ rot.T
-
-
-def inside_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """bool per point (N, 2): inside the polygon (M, 2)."""
-    from matplotlib.path import Path as MplPath
-
-    return MplPath(poly).contains_points(points)
 
 
 def polygon_area_mm2(poly: np.ndarray) -> float:
