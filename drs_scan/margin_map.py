@@ -151,10 +151,20 @@ def _smooth(z: np.ndarray, sigma_cells: float) -> np.ndarray:
 
 def contours(x: np.ndarray, y: np.ndarray, z: np.ndarray, level: float) -> list[np.ndarray]:
     """Iso-lines of ``z`` (ny, nx) on axes ``x``, ``y`` at ``level`` (NaN cells excluded)."""
-    import contourpy
+    import matplotlib
 
-    gen = contourpy.contour_generator(x, y, np.ma.masked_invalid(z), line_type=contourpy.LineType.Separate)
-    return [np.asarray(ln) for ln in gen.lines(level) if len(ln) >= 2]
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    z = np.ma.masked_invalid(z)
+    if z.count() < 4 or not (z.min() < level < z.max()):
+        return []
+    fig, ax = plt.subplots()
+    try:
+        segs = ax.contour(x, y, z, [level]).allsegs[0]
+    finally:
+        plt.close(fig)
+    return [np.asarray(ln) for ln in segs if len(ln) >= 2]
 
 
 def build_map(table: SpectraTable, model: TissueClassifier, cfg: MapConfig | None = None,

@@ -147,3 +147,21 @@ def test_scripted_area_campaign_json(tmp_path):
     assert a["coverage"] >= 0.95 and a["ood_recall"] >= 0.95
     assert (tmp_path / "scripted-seed5" / "trial-0" / "map.png").is_file()
     json.dumps(result)  # JSON-friendly
+
+
+def test_servo_trial_pairs_each_spectrum_with_its_truth_and_row():
+    from common.schemas import ServoStatus, SimTruth
+    from drs_scan.area_servo import _trial_spectra
+
+    def spec(t_ns: int) -> Spectrum:
+        return Spectrum(t_ns, 0, np.linspace(468, 720, 4), np.ones(4), 1.0, "scan", "a", [0.6, 0.0, 0.07], 20000, "S")
+
+    # truth every 10 ms: row 0 in contact, row 1 lifted 0.8 mm at one sample
+    truth = [SimTruth(i * 10_000_000, i, [0, 0], [0, 0], [0, 0, 0], [0, 0, 0], 0.8 if i == 15 else 0.0, 0.0, True,
+                      "lamb_liver", [0.001 * i, -0.002]) for i in range(20)]
+    statuses = [ServoStatus(0, 0, "scan", "a", row=0), ServoStatus(100_000_000, 1, "scan", "a", row=1),
+                ServoStatus(200_000_000, 2, "done", "a", row=-1)]
+    out = _trial_spectra([spec(50_000_000), spec(120_000_000)], truth[::-1], statuses, statuses[-1], 0.0)
+    np.testing.assert_allclose(out.truth_xy_mm, [[5.0, -2.0], [12.0, -2.0]])
+    assert out.truth_row.tolist() == [0, 1]
+    assert out.extra["contact_lost_rows"] == 1 and out.robot_s == pytest.approx(0.2)
