@@ -8,16 +8,16 @@ several systems can share one Zenoh network.
 | camera/wrist | robot_io → perception | Image (mono8) |
 | perception/features | perception → servo | Features |
 | perception/height | perception → servo | Height |
-| servo/target | CLI → servo | Target (msgpack or JSON) |
+| servo/target | CLI, console → servo (console shows all) | Target (msgpack or JSON) |
 | servo/status | servo → all | ServoStatus |
 | robot/cmd/twist | servo → robot_io | Twist |
-| robot/estop | anyone → robot_io | EStop |
+| robot/estop | anyone (CLI, console) → robot_io | EStop |
 | spectro/spectrum | spectro → all | Spectrum |
 | sim/truth | robot_io sim → spectro sim, eval | SimTruth |
 | alive/<service> | every service | liveliness token |
 | robot/cmd/{reset,sample,place,seed,handheld,clear,status} | queryables of robot_io | Request → Reply |
 | spectro/cmd/{calibrate,integration,status} | queryables of spectro | Request → Reply |
-| servo/cmd/status | queryable of servo | Request → Reply |
+| servo/cmd/{status,abort} | queryables of servo | Request → Reply |
 """
 
 from __future__ import annotations
@@ -95,5 +95,5 @@ class Keys:
         return self._k(f"spectro/cmd/{command}")
 
     def servo_cmd(self, command: str) -> str:
-        """Queryable key of a servo command (status)."""
+        """Queryable key of a servo command (status, abort)."""
         return self._k(f"servo/cmd/{command}")

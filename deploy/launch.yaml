@@ -1,7 +1,8 @@
 # How `drs up` launches the system on one host (drs_scan/launch.py: LaunchConfig).
 run_dir: runs/current
-services: [robot_io, perception, servo, spectro, recorder]
-ports: {robot_io: 7447, perception: 7448, servo: 7449, spectro: 7450, recorder: 7451, oracle: 7452}
+services: [robot_io, perception, servo, spectro, recorder, console]
+# Zenoh listen ports (the console's web page is on deploy/console.yaml's `port`, 8470)
+ports: {robot_io: 7447, perception: 7448, servo: 7449, spectro: 7450, recorder: 7451, oracle: 7452, console: 7453}
 cores_per_service: 2
 ready_timeout_s: 60.0
 # niceness per program (`nice -n`): the twin's rendering, spectro and the recorder yield the

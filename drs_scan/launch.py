@@ -26,8 +26,9 @@ log = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
-SERVICES = ("robot_io", "perception", "servo", "spectro", "recorder", "oracle")
-"""Programs of deploy/supervisord.conf (``oracle`` is an evaluation tool, started only on request)."""
+SERVICES = ("robot_io", "perception", "servo", "spectro", "recorder", "oracle", "console")
+"""Programs of deploy/supervisord.conf (``oracle`` is an evaluation tool, started only on request;
+``console`` is the surgeon's web page, deploy/console.yaml)."""
 
 
 class LaunchError(DrsError):

@@ -2,10 +2,15 @@
 # Idempotent set-up of drs-scan on a fresh machine: system libraries for headless MuJoCo
 # rendering, a virtual environment in .venv, the CPU build of torch, and the project itself.
 # Re-running is cheap: the install is skipped while pyproject.toml is unchanged.
+# `--browser` also installs Debian's headless-capable Chromium and its driver for the console's
+# browser tests (`make test` asks for it; `make demo` does not need a browser).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 iproute2 procps)
+if [ "${1:-}" = "--browser" ]; then
+  APT_PACKAGES+=(chromium chromium-driver)
+fi
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

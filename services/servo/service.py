@@ -4,7 +4,8 @@ Subscribes ``keys.features``, ``keys.height``, ``keys.robot_state``, ``keys.targ
 ``keys.estop``; watches robot_io's liveliness; publishes ``Twist`` on ``keys.twist``
 (``QoS.CONTROL``, a fresh command whenever new features arrive and at least ``twist_hz`` of robot
 time while active) and ``ServoStatus`` on ``keys.servo_status`` (at every stage change and at least
-``status_hz`` of robot time and of wall time); answers ``keys.servo_cmd("status")``; declares
+``status_hz`` of robot time and of wall time); answers ``keys.servo_cmd("status")`` and
+``keys.servo_cmd("abort")`` (abort the active line and retract; ``args.reason`` says why); declares
 ``keys.alive("servo")``. Malformed input is logged and counted, never fatal.
 """
 
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import Bus, BusConfig, QoS, open_bus
+from common.bus import Bus, BusConfig, IncomingQuery, QoS, open_bus
 from common.clock import NS_PER_S
 from common.codec import DecodeCounter, to_jsonable
 from common.errors import ConfigError, DecodeError, ValidationError
@@ -87,6 +88,7 @@ class ServoService:
         self.targets = bus.subscribe(keys.target, capacity=16)
         self.estops = bus.subscribe(keys.estop, capacity=16)
         self.status_queries = bus.queryable(keys.servo_cmd("status"))
+        self.abort_queries = bus.queryable(keys.servo_cmd("abort"))
         self.robot_watch = bus.watch_liveliness(keys.alive("robot_io"))
         self.token = bus.declare_token(keys.alive("servo"))
         self.twist_seq = 0
@@ -131,6 +133,8 @@ class ServoService:
                 ctl.observe_features(f)
         for item in self.targets.drain():
             self._on_target(item.key, item.payload)
+        for q in self.abort_queries.drain():
+            self._on_abort(q)
         v, fresh = ctl.tick()
         self._publish_twist(v, fresh)
         self._publish_status()
@@ -159,6 +163,19 @@ class ServoService:
             self._reject(key, t.line_id, refusal)
         else:
             log.info("target %s accepted: %s -> %s at %.1f mm/s", t.line_id, t.start_px, t.end_px, t.speed_mm_s)
+
+    def _on_abort(self, q: IncomingQuery) -> None:
+        """An operator's abort (the console's button): the active line aborts and retracts."""
+        ctl = self.controller
+        try:
+            reason = str(q.request().args.get("reason") or "operator abort")
+        except DecodeError as exc:
+            q.reply(Reply(False, error=f"malformed abort request: {exc}"))
+            return
+        was = ctl.stage
+        ctl.abort(reason)
+        q.reply(Reply(True, data={"was_active": was in ACTIVE, "line_id": ctl.line.line_id if ctl.line else "",
+                                  "stage": ctl.stage}))
 
     def _reject(self, key: str, line_id: str, why: str) -> None:
         ctl = self.controller

@@ -1,0 +1,385 @@
+"""The console's pure core: what the page shows (:class:`ConsoleState`), what it may send
+(:func:`target_from_command`), who may send it (:class:`AccessPolicy`, :func:`origin_allowed`),
+the e-stop release confirmation (:class:`ReleaseGate`), the e-stop timing
+(:class:`EStopTimer`) and the log of every command (:class:`CommandLog`).
+
+No bus, no web server, no threads of its own; the shell (:mod:`.service`, :mod:`.web`) feeds it.
+Pixels are scene-image pixels ``(u, v)``; stamps are robot time (ns).
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import hmac
+import json
+import logging
+import math
+import secrets
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+from urllib.parse import urlsplit
+
+import numpy as np
+
+from common import codec
+from common.errors import ConfigError, DecodeError, DrsError
+from common.schemas import Features, RobotState, ServoStatus, Spectrum, Stage, Target
+
+from .config import LOOPBACK_HOSTS, ConsoleConfig
+
+log = logging.getLogger(__name__)
+
+ACTIVE = (Stage.APPROACH, Stage.SCAN, Stage.RETRACT)
+
+
+class CommandError(DrsError):
+    """A command from the page was refused before it reached the bus (the message says why)."""
+
+
+class CommandKind(enum.Enum):
+    """What a page may ask for."""
+
+    LINE = "line"  # send a target line (the same Target as ``drs line``)
+    ABORT = "abort"  # abort the active line (servo retracts)
+    ESTOP = "estop"  # engage the latched e-stop
+    RELEASE_REQUEST = "release_request"  # first step of releasing the e-stop: get a nonce
+    RELEASE_CONFIRM = "release_confirm"  # second step: confirm with that nonce
+
+
+def command_kind(body: dict[str, Any]) -> CommandKind:
+    """The kind of a page command (``{"type": ...}``); CommandError if unknown."""
+    raw = body.get("type") if isinstance(body, dict) else None
+    try:
+        return CommandKind(raw)
+    except ValueError:
+        raise CommandError(f"unknown command type {raw!r}; known: {[k.value for k in CommandKind]}") from None
+
+
+# --------------------------------------------------------------------------- access
+
+
+class AccessPolicy:
+    """The token rule: binding to a non-loopback address needs a token; with a token set,
+    every request must carry it (compared in constant time)."""
+
+    def __init__(self, host: str, token: str) -> None:
+        if host not in LOOPBACK_HOSTS and not token:
+            raise ConfigError(f"console: binding to {host!r} (not localhost) needs a token "
+                              "(set token_file, or token)")
+        self.token = token
+
+    @property
+    def required(self) -> bool:
+        """True when requests must carry the token."""
+        return bool(self.token)
+
+    def allows(self, given: str | None) -> bool:
+        """True if a request carrying ``given`` (None: none) may go on."""
+        if not self.token:
+            return True
+        return given is not None and hmac.compare_digest(given.encode(), self.token.encode())
+
+
+def origin_allowed(origin: str | None, host_header: str | None) -> bool:
+    """A browser request's ``Origin`` must be the console's own page (``host:port`` equal to the
+    ``Host`` it was sent to): another site open in the same browser must not drive the arm
+    (cross-site WebSocket hijacking). No ``Origin`` (a non-browser client) is allowed."""
+    if origin is None:
+        return True
+    if not host_header:
+        return False
+    return urlsplit(origin).netloc.lower() == host_header.lower()
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def _pixel(name: str, value: Any) -> list[float]:
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise CommandError(f"{name} must be [u, v] in scene pixels, got {value!r}")
+    out = []
+    for x in value:
+        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+            raise CommandError(f"{name} must be two finite numbers, got {value!r}")
+        out.append(float(x))
+    return out
+
+
+def target_from_command(body: dict[str, Any], line_id: str) -> Target:
+    """The :class:`Target` a page's line command asks for: ``start``/``end`` ``[u, v]`` (scene
+    px), ``speed_mm_s``, ``tissue`` (the target's ``sample_id``; "" = the robot's sample) and an
+    optional ``line_id`` (default ``line_id``). Only its form is checked here; servo checks its
+    content (inside the image, length, speed limits) and refuses it on its status with the reason,
+    as for ``drs line --no-check``."""
+    speed = body.get("speed_mm_s", 5.0)
+    if isinstance(speed, bool) or not isinstance(speed, int | float) or not math.isfinite(speed):
+        raise CommandError(f"speed_mm_s must be a finite number, got {speed!r}")
+    fields = {"start_px": _pixel("start", body.get("start")), "end_px": _pixel("end", body.get("end")),
+              "speed_mm_s": float(speed), "line_id": body.get("line_id") or line_id,
+              "sample_id": body.get("tissue", "")}
+    try:
+        return codec.from_fields(Target, fields)
+    except DecodeError as exc:
+        raise CommandError(str(exc)) from exc
+
+
+class ReleaseGate:
+    """Releasing a latched e-stop takes two steps: a request, which returns a one-time nonce,
+    and a confirmation carrying it within ``confirm_s`` (wall). The page asks the person in a
+    dialog between the two, so one stray click or key cannot release the arm."""
+
+    def __init__(self, confirm_s: float, clock: Callable[[], float]) -> None:
+        self.confirm_s = confirm_s
+        self.clock = clock
+        self._pending: dict[str, float] = {}
+
+    def request(self) -> str:
+        """A fresh nonce to confirm with."""
+        now = self.clock()
+        self._pending = {n: t for n, t in self._pending.items() if now - t <= self.confirm_s}
+        nonce = secrets.token_hex(8)
+        self._pending[nonce] = now
+        return nonce
+
+    def confirm(self, nonce: Any) -> None:
+        """Consume ``nonce``; CommandError if it is unknown, used or expired."""
+        if not isinstance(nonce, str) or nonce not in self._pending:
+            raise CommandError("release not confirmed: no pending release request with this nonce")
+        asked = self._pending.pop(nonce)
+        if self.clock() - asked > self.confirm_s:
+            raise CommandError(f"release not confirmed within {self.confirm_s:.0f} s: ask again")
+
+
+@dataclass
+class EStopTimer:
+    """Robot time from an e-stop command's arrival at the console to the first robot state
+    reporting the e-stop latched with the tip still (speed below ``still_speed_mm_s``).
+
+    The arrival is stamped with the newest robot state seen then (robot_io publishes at
+    >= 100 Hz, so this is at most one state period early: the figure errs long, never short)."""
+
+    still_speed_mm_s: float
+    arrival_ns: int | None = None
+    still_ns: int | None = None
+
+    def engage(self, arrival_ns: int | None) -> None:
+        """An e-stop command arrived at robot time ``arrival_ns`` (None: no robot state yet)."""
+        if arrival_ns is not None and (self.arrival_ns is None or self.still_ns is not None):
+            self.arrival_ns, self.still_ns = arrival_ns, None
+
+    def observe(self, rs: RobotState) -> float | None:
+        """Feed a robot state; returns the delay (ms of robot time) when this one ends it."""
+        if self.arrival_ns is None or self.still_ns is not None or rs.stamp_ns < self.arrival_ns:
+            return None
+        speed_mm_s = 1000.0 * float(np.linalg.norm(rs.tip_vel_m_s))
+        if rs.estop and speed_mm_s < self.still_speed_mm_s:
+            self.still_ns = rs.stamp_ns
+            return self.delay_ms
+        return None
+
+    @property
+    def delay_ms(self) -> float | None:
+        """The last measured delay (ms, robot time), or None."""
+        if self.arrival_ns is None or self.still_ns is None:
+            return None
+        return (self.still_ns - self.arrival_ns) / 1e6
+
+
+class CommandLog:
+    """Every command a page sent, with its origin (client address) and outcome: logged, kept
+    (the newest ``keep``) for the page, and handed to ``sink`` as one JSON line (a file)."""
+
+    def __init__(self, sink: Callable[[str], None] | None = None, keep: int = 50) -> None:
+        self.sink = sink
+        self.entries: collections.deque[dict[str, Any]] = collections.deque(maxlen=keep)
+        self._lock = threading.Lock()
+
+    def record(self, origin: str, kind: str, ok: bool, detail: str, wall_s: float,
+               robot_ns: int | None, args: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Log one command; returns the entry."""
+        entry = {"wall_s": round(wall_s, 3), "robot_ns": robot_ns, "origin": origin, "command": kind,
+                 "ok": ok, "detail": detail, "args": args or {}}
+        (log.info if ok else log.warning)("command %s from %s: %s%s", kind, origin, "ok" if ok else "refused: ",
+                                          detail)
+        with self._lock:
+            self.entries.append(entry)
+            if self.sink is not None:
+                self.sink(json.dumps(entry, default=str))
+        return entry
+
+    def recent(self) -> list[dict[str, Any]]:
+        """The kept entries, newest last."""
+        with self._lock:
+            return list(self.entries)
+
+
+# --------------------------------------------------------------------------- state
+
+
+def rejection_reason(status_reason: str, line_id: str) -> str | None:
+    """Why servo refused ``line_id``, if ``status_reason`` says it did (servo's notice
+    ``target 'ID' rejected: WHY``, the form ``drs line --wait`` follows too)."""
+    prefix = f"target {line_id!r} rejected: "
+    return status_reason[len(prefix):] if status_reason.startswith(prefix) else None
+
+
+@dataclass
+class LineRecord:
+    """A line the console saw sent (by a page or anyone else) and what became of it."""
+
+    line_id: str
+    start_px: list[float]
+    end_px: list[float]
+    speed_mm_s: float
+    sample_id: str
+    state: str = "sent"  # sent, refused, or a servo stage
+    reason: str = ""
+    progress: float = 0.0
+    from_console: bool = False
+
+
+@dataclass
+class ConsoleState:
+    """Everything the page shows, fed by the shell from the bus (thread-safe)."""
+
+    cfg: ConsoleConfig
+    robot: RobotState | None = None
+    servo: ServoStatus | None = None
+    features: Features | None = None
+    spectrum: Spectrum | None = None
+    alive: list[str] = field(default_factory=list)
+    lines: collections.OrderedDict[str, LineRecord] = field(default_factory=collections.OrderedDict)
+    planned: str = ""  # line id of the path drawn as planned
+    track: collections.deque[tuple[float, float]] = field(default_factory=collections.deque)
+    intensity: collections.deque[tuple[float, float]] = field(default_factory=collections.deque)
+    estop_timer: EStopTimer | None = None
+    estop_delays_ms: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self._lock = threading.Lock()
+        self.track = collections.deque(maxlen=self.cfg.track_max_points)
+        self.intensity = collections.deque(maxlen=self.cfg.intensity_max_points)
+        self.estop_timer = EStopTimer(self.cfg.still_speed_mm_s)
+
+    # ------------------------------------------------------------------ feeds
+
+    def robot_stamp_ns(self) -> int | None:
+        """The newest robot time seen (None before the first robot state)."""
+        rs = self.robot
+        return rs.stamp_ns if rs is not None else None
+
+    def on_robot_state(self, rs: RobotState) -> None:
+        with self._lock:
+            if self.robot is not None and rs.stamp_ns < self.robot.stamp_ns:
+                return  # late
+            self.robot = rs
+            assert self.estop_timer is not None
+            delay = self.estop_timer.observe(rs)
+            if delay is not None:
+                self.estop_delays_ms.append(delay)
+                log.info("e-stop: arm still %.1f ms (robot time) after the command reached the console", delay)
+
+    def on_estop_command(self) -> None:
+        """An e-stop command arrived (start the timing at the newest robot time)."""
+        with self._lock:
+            assert self.estop_timer is not None
+            self.estop_timer.engage(self.robot_stamp_ns())
+
+    def on_target(self, t: Target, from_console: bool = False) -> None:
+        """A target seen on the bus (or just sent): the new planned path."""
+        with self._lock:
+            rec = self.lines.get(t.line_id)
+            if rec is None:
+                rec = LineRecord(t.line_id, list(t.start_px), list(t.end_px), t.speed_mm_s, t.sample_id)
+                self.lines[t.line_id] = rec
+                while len(self.lines) > 50:
+                    self.lines.popitem(last=False)
+            rec.from_console = rec.from_console or from_console
+            if self.planned != t.line_id:
+                self.planned = t.line_id
+                self.track.clear()
+
+    def on_servo_status(self, st: ServoStatus) -> None:
+        with self._lock:
+            self.servo = st
+            for rec in self.lines.values():
+                why = rejection_reason(st.reason, rec.line_id)
+                if why is not None and rec.state == "sent":
+                    rec.state, rec.reason = "refused", why
+            rec = self.lines.get(st.line_id)
+            if rec is not None and rec.state != "refused":
+                rec.state, rec.reason, rec.progress = st.stage, st.reason, st.progress
+
+    def on_features(self, f: Features) -> None:
+        with self._lock:
+            self.features = f
+            st = self.servo
+            if (f.tip_valid and st is not None and st.stage in ACTIVE and st.line_id == self.planned
+                    and not f.predicted):
+                self.track.append((round(f.tip_px[0], 1), round(f.tip_px[1], 1)))
+
+    def on_spectrum(self, s: Spectrum) -> None:
+        with self._lock:
+            self.spectrum = s
+            if math.isfinite(s.intensity):
+                self.intensity.append((round(s.stamp_ns / 1e9, 3), round(float(s.intensity), 5)))
+
+    def set_alive(self, services: list[str]) -> None:
+        with self._lock:
+            self.alive = sorted(services)
+
+    # ------------------------------------------------------------------ views
+
+    def overlay(self) -> dict[str, Any]:
+        """The features drawn over a video frame (sent with each frame)."""
+        f = self.features
+        if f is None:
+            return {}
+        return {"tip": [round(x, 1) for x in f.tip_px], "tip_valid": f.tip_valid,
+                "light": [round(x, 1) for x in f.light_px], "light_valid": f.light_valid, "stamp_ns": f.stamp_ns}
+
+    def snapshot(self) -> dict[str, Any]:
+        """The page's view of the system, as JSON-able data."""
+        with self._lock:
+            return {
+                "robot": self._robot_view(),
+                "servo": codec.to_jsonable(self.servo) if self.servo is not None else None,
+                "alive": list(self.alive),
+                "planned": self._line_view(self.lines.get(self.planned)),
+                "lines": [self._line_view(r) for r in list(self.lines.values())[-10:]],
+                "track": [list(p) for p in self.track],
+                "spectrum": self._spectrum_view(),
+                "intensity": [list(p) for p in self.intensity],
+                "estop_delay_ms": self.estop_delays_ms[-1] if self.estop_delays_ms else None,
+                "estop_delays_ms": list(self.estop_delays_ms[-20:]),
+            }
+
+    def _robot_view(self) -> dict[str, Any] | None:
+        rs = self.robot
+        if rs is None:
+            return None
+        return {"stamp_ns": rs.stamp_ns, "mode": rs.mode, "estop": rs.estop, "faults": list(rs.faults),
+                "tip_pos_m": [round(x, 5) for x in rs.tip_pos_m], "force_n": round(rs.ext_force_n, 3),
+                "speed_mm_s": round(1000.0 * float(np.linalg.norm(rs.tip_vel_m_s)), 3), "sample_id": rs.sample_id}
+
+    @staticmethod
+    def _line_view(rec: LineRecord | None) -> dict[str, Any] | None:
+        if rec is None:
+            return None
+        return {"line_id": rec.line_id, "start": rec.start_px, "end": rec.end_px, "speed_mm_s": rec.speed_mm_s,
+                "tissue": rec.sample_id, "state": rec.state, "reason": rec.reason,
+                "progress": round(rec.progress, 4), "from_console": rec.from_console}
+
+    def _spectrum_view(self) -> dict[str, Any] | None:
+        s = self.spectrum
+        if s is None:
+            return None
+        wl, mu = np.asarray(s.wavelength_nm, float), np.asarray(s.mu_drs, float)
+        step = max(1, math.ceil(len(wl) / self.cfg.spectrum_max_points))
+        return {"stamp_ns": s.stamp_ns, "line_id": s.line_id, "stage": s.stage, "intensity": float(s.intensity),
+                "wavelength_nm": [round(float(x), 2) for x in wl[::step]],
+                "mu_drs": [round(float(x), 5) if math.isfinite(x) else None for x in mu[::step]],
+                "saturated": s.saturated}
