@@ -103,7 +103,7 @@ class ConsoleService:
                 return
             img = self.decoder.decode(rx.key, rx.payload, Image)
             if img is not None:
-                self.video.on_image(camera, img, self.epoch_ms(), self.state.overlay())
+                self.video.on_image(camera, img, self.epoch_ms(), self.state.overlay(), self.state.robot_stamp_ns())
         return handle
 
     # ------------------------------------------------------------------ views
@@ -204,7 +204,7 @@ def run(cfg: ConsoleConfig, bus_cfg: BusConfig) -> int:
         with open_bus(bus_cfg) as bus:
             svc = bootstrap(cfg, bus=bus, keys=Keys(bus_cfg.key_prefix), token=token, command_sink=sink)
             server = uvicorn.Server(uvicorn.Config(build_app(svc), host=cfg.host, port=cfg.port, log_config=None,
-                                                   ws="websockets", lifespan="off", access_log=False))
+                                                   ws="websockets-sansio", lifespan="off", access_log=False))
             log.info("console on http://%s:%d/%s", cfg.host, cfg.port, " (token required)" if token else "")
             try:
                 server.run()  # handles SIGINT/SIGTERM itself

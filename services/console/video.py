@@ -3,7 +3,8 @@ for every page that watches it, at most ``max_fps`` (wall), and only while a pag
 
 A packet is ``[4-byte big-endian header length][JSON header][JPEG]``; the header holds the camera,
 the frame's ``seq`` and ``stamp_ns`` (robot time), ``rx_ms`` (wall clock, ms since the epoch, when
-the console received it: the page measures the frame-to-screen delay against it on one host), the
+the console received it: the page measures the frame-to-screen delay against it on one host),
+``age_ms`` (robot time from the frame's render to its receipt, against the newest robot state), the
 image size and the overlay (tip and light centre) current when it was encoded.
 """
 
@@ -91,8 +92,11 @@ class VideoHub:
         with self._lock:
             return bool(self._listeners[camera])
 
-    def on_image(self, camera: str, img: Image, rx_ms: float, overlay: dict[str, Any]) -> bool:
-        """Encode ``img`` if a page watches and the rate allows; True if a packet was made."""
+    def on_image(self, camera: str, img: Image, rx_ms: float, overlay: dict[str, Any],
+                 robot_now_ns: int | None = None) -> bool:
+        """Encode ``img`` if a page watches and the rate allows; True if a packet was made.
+        ``robot_now_ns``: the newest robot time when it arrived (the header's ``age_ms``: robot
+        time from render to the console)."""
         if not self.watched(camera):
             return False
         fps = self.max_fps(camera)
@@ -107,7 +111,8 @@ class VideoHub:
             return False
         self._last_ms[camera] = rx_ms
         header = {"camera": camera, "seq": img.seq, "stamp_ns": img.stamp_ns, "rx_ms": rx_ms,
-                  "width": img.width, "height": img.height, "overlay": overlay}
+                  "width": img.width, "height": img.height, "overlay": overlay,
+                  "age_ms": round((robot_now_ns - img.stamp_ns) / 1e6, 2) if robot_now_ns is not None else None}
         with self._lock:
             n = self.encoded[camera] = self.encoded[camera] + 1
             self._frames[camera] = Frame(n, pack(header, jpeg))

@@ -203,3 +203,26 @@ def test_target_refused_when_robot_io_is_absent(missing: str) -> None:
     svc.spin_once(0.0)
     st = [codec.decode(r.payload, ServoStatus) for r in box.drain()]
     assert st[-1].rejected == 1 and "no robot state" in st[-1].reason
+
+
+def test_abort_query_aborts_the_active_line_and_retracts() -> None:
+    import threading
+
+    from tests.conftest import wait_for
+
+    rig = Rig(start=(0.6, 0.0, 0.13))
+    rig.run(0.1)
+    start, end = rig.target_px([0.6, 0.0, 0.1], [0.61, 0.0, 0.1])
+    rig.user.publish(KEYS.target, f'{{"start": {start}, "end": {end}}}'.encode())
+    rig.run(0.3)
+    assert rig.stage() == Stage.APPROACH
+    result = {}
+    t = threading.Thread(target=lambda: result.update(
+        reply=rig.user.query(KEYS.servo_cmd("abort"), Request("abort", {"reason": "operator abort (test)"}))))
+    t.start()
+    wait_for(lambda: rig.svc.spin_once(0.0) or "reply" in result, 5.0, what="abort reply")
+    t.join()
+    assert result["reply"].ok and result["reply"].data["was_active"] is True
+    assert rig.stage() == Stage.RETRACT and rig.svc.controller.reason == "operator abort (test)"
+    rig.run(3.0, until=lambda: rig.stage() == Stage.ABORTED)
+    assert rig.stage() == Stage.ABORTED and "operator abort" in rig.statuses[-1].reason
