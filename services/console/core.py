@@ -273,9 +273,7 @@ class ConsoleState:
 
     def on_robot_state(self, rs: RobotState) -> None:
         with self._lock:
-            if self.robot is not None and rs.stamp_ns < self.robot.stamp_ns:
-                return  # late
-            self.robot = rs
+            self.robot = rs  # one delivery thread, in order: a stamp going back is a restarted robot clock
             assert self.estop_timer is not None
             delay = self.estop_timer.observe(rs)
             if delay is not None:

@@ -24,8 +24,16 @@ from common.keys import Keys
 from common.schemas import EStop, Features, Image, Request, RobotState, ServoStatus, Spectrum
 
 from .config import ConsoleConfig
-from .core import AccessPolicy, CommandError, CommandKind, CommandLog, ConsoleState, ReleaseGate, command_kind, \
-    target_from_command
+from .core import (
+    AccessPolicy,
+    CommandError,
+    CommandKind,
+    CommandLog,
+    ConsoleState,
+    ReleaseGate,
+    command_kind,
+    target_from_command,
+)
 from .reports import list_reports
 from .video import VideoHub
 

@@ -23,16 +23,12 @@ from common.keys import Keys
 from common.schemas import RobotState
 from drs_scan.client import SystemClient
 from drs_scan.demo import default_line
+from tests import chromium
 from tests.conftest import free_port, wait_for
 
 pytestmark = [pytest.mark.browser, pytest.mark.e2e, pytest.mark.timeout(900)]
 
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMEDRIVER = Path("/usr/bin/chromedriver")
 SHOTS = Path(__file__).resolve().parents[2] / "runs" / "console-browser"
-CHROMIUM_FLAGS = ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--disable-dev-shm-usage", "--window-size=1400,1100")
 SAMPLE = "lamb_liver"
 LINE_MM = 20.0
 
@@ -40,18 +36,9 @@ LINE_MM = 20.0
 @pytest.fixture
 def browser(tmp_path):
     """Headless Chromium through the system chromedriver (never Selenium Manager: no download)."""
-    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
-        pytest.fail("Chromium and chromedriver are missing: run `bash scripts/setup.sh --browser` (make test does)")
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = str(CHROMIUM)
-    for flag in CHROMIUM_FLAGS:
-        opts.add_argument(flag)
-    opts.add_argument(f"--user-data-dir={tmp_path / 'chromium-profile'}")
-    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
-    driver.set_page_load_timeout(60)
+    if not chromium.available():
+        pytest.fail(chromium.MISSING)
+    driver = chromium.start_chromium(tmp_path / "chromium-profile")
     try:
         yield driver
     finally:
@@ -149,7 +136,8 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     # 2. draw the line on the live image, start it, watch it scanned to done
     page.draw(start, end)
     drawn = page.js("drsConsole.drawn")
-    assert np.allclose(drawn["start"], start, atol=2.0) and np.allclose(drawn["end"], end, atol=2.0), (drawn, start, end)
+    assert np.allclose(drawn["start"], start, atol=2.0), (drawn, start)
+    assert np.allclose(drawn["end"], end, atol=2.0), (drawn, end)
     page.click("start")
     line_id = wait_for(page.sent_line, 20, 0.1, "the page to send the line")
     wait_for(lambda: page.stage() == "scan", 240, 0.2, "the scan stage")

@@ -213,7 +213,7 @@ function plotIntensity(rows) {
 // ------------------------------------------------------------------ video
 
 function connectVideo(camera, canvas) {
-  const stats = C.stats[camera] = {frames: 0, fps: 0, delays: [], ages: [], draws: [], lastDraw: 0, header: null};
+  const stats = C.stats[camera] = {frames: 0, fps: 0, delays: [], ages: [], log: [], draws: [], lastDraw: 0, header: null};
   let latest = null, scheduled = false;
   const ws = new WebSocket(wsUrl("/ws/video/" + camera));
   ws.binaryType = "arraybuffer";
@@ -240,6 +240,7 @@ function connectVideo(camera, canvas) {
     const now = Date.now();
     stats.frames += 1; stats.header = header; stats.lastDraw = now;
     stats.delays.push(now - header.rx_ms); if (stats.delays.length > 300) stats.delays.shift();
+    stats.log.push([header.seq, header.stamp_ns, now]); if (stats.log.length > 600) stats.log.shift();
     if (header.age_ms !== null) { stats.ages.push(header.age_ms); if (stats.ages.length > 300) stats.ages.shift(); }
     stats.draws.push(performance.now()); while (stats.draws.length > 2 && stats.draws[0] < performance.now() - 2000) stats.draws.shift();
     if (stats.draws.length > 1) stats.fps = 1000 * (stats.draws.length - 1) / (stats.draws[stats.draws.length - 1] - stats.draws[0]);

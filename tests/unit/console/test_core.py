@@ -176,3 +176,10 @@ def test_state_estop_timing_through_the_feeds() -> None:
     st.on_robot_state(robot(120_000_000, estop=True))
     assert st.snapshot()["estop_delay_ms"] == pytest.approx(20.0)
     assert st.snapshot()["robot"]["estop"] is True
+
+
+def test_state_follows_a_restarted_robot_clock() -> None:
+    st = ConsoleState(ConsoleConfig())
+    st.on_robot_state(robot(18_000_000_000))
+    st.on_robot_state(robot(5_000_000))  # robot_io reset: its clock starts again
+    assert st.robot_stamp_ns() == 5_000_000
