@@ -307,9 +307,9 @@ class ConsoleState:
                 why = rejection_reason(st.reason, rec.line_id)
                 if why is not None and rec.state == "sent":
                     rec.state, rec.reason = "refused", why
-            rec = self.lines.get(st.line_id)
-            if rec is not None and rec.state != "refused":
-                rec.state, rec.reason, rec.progress = st.stage, st.reason, st.progress
+            current = self.lines.get(st.line_id)
+            if current is not None and current.state != "refused":
+                current.state, current.reason, current.progress = st.stage, st.reason, st.progress
 
     def on_features(self, f: Features) -> None:
         with self._lock:

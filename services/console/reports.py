@@ -23,7 +23,7 @@ def list_reports(root: Path, limit: int = 50) -> list[dict[str, Any]]:
     modification time (s since the epoch)."""
     if not root.is_dir():
         return []
-    found = []
+    found: list[dict[str, Any]] = []
     for path in root.rglob("report.md"):
         rel = path.relative_to(root)
         if len(rel.parts) > MAX_DEPTH or not path.is_file():

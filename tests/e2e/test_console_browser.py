@@ -1,6 +1,8 @@
 """The surgeon's console in a real browser (headless Debian Chromium driven by Selenium) against
-the real system on the twin (robot_io, perception with the shipped weights, servo, spectro and
-the console under supervisord, on free ports): the video advances; a line drawn with the mouse on
+the system on the twin (robot_io rendering both cameras, servo, spectro and the console under
+supervisord, on free ports; perception played by the oracle, which needs a fraction of the real
+networks' CPU on a loaded 2-core machine: ``DRS_TEST_PERCEPTION=perception`` runs the real one,
+whose scans tests/e2e/test_scan_e2e.py covers): the video advances; a line drawn with the mouse on
 the live image is scanned to done; the e-stop pressed mid-scan stops the arm; its release needs
 the confirmation; a bad line is refused with servo's reason. Screenshots of each step go to
 ``runs/console-browser/`` (and the test's tmp dir); the figures it measured (browser fps and
@@ -10,6 +12,7 @@ frame-to-screen delay while the scan runs, e-stop delay in robot time) to ``figu
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -29,6 +32,7 @@ from tests.conftest import free_port, wait_for
 pytestmark = [pytest.mark.browser, pytest.mark.e2e, pytest.mark.timeout(900)]
 
 SHOTS = Path(__file__).resolve().parents[2] / "runs" / "console-browser"
+PERCEPTION = os.environ.get("DRS_TEST_PERCEPTION", "oracle")  # or "perception" (the shipped networks)
 SAMPLE = "lamb_liver"
 LINE_MM = 20.0
 
@@ -103,7 +107,7 @@ def robot_still_in_estop(bus_box: Any) -> RobotState | None:
 
 def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, browser, tmp_path) -> None:
     web = free_port()
-    sup, bus, cfg = launch_system(["robot_io", "perception", "servo", "spectro", "console"],
+    sup, bus, cfg = launch_system(["robot_io", PERCEPTION, "servo", "spectro", "console"],
                                   extra_args={"console": f"--set port={web}"}, timeout_s=180.0)
     keys = Keys()
     client = SystemClient(bus, keys)
@@ -129,7 +133,7 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     first = page.frames()
     wait_for(lambda: page.frames() >= first + 10, 60, 0.2, "the scene video to advance")
     wait_for(lambda: all(s in page.js("drsConsole.state ? drsConsole.state.alive : []")
-                         for s in ("robot_io", "perception", "servo", "spectro", "console")), 30, 0.2,
+                         for s in ("robot_io", PERCEPTION, "servo", "spectro", "console")), 30, 0.2,
              "every service's liveliness on the page")
     page.shot("1-live")
 
@@ -201,7 +205,8 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     assert kinds.count("line") == 3 and "estop" in kinds and "release_confirm" in kinds, kinds
     assert all(e["origin"].startswith("127.0.0.1:") for e in entries), entries
 
-    figures = {"estop_page_to_still_ms_robot_time": estop_ms, "still_stamp_ns": still.stamp_ns,
+    figures = {"perception": PERCEPTION, "load_avg_1min": os.getloadavg()[0],
+               "estop_page_to_still_ms_robot_time": estop_ms, "still_stamp_ns": still.stamp_ns,
                "scan_fps_samples": len(fps), "scan_fps_median": statistics.median(fps) if fps else None,
                "scan_fps_min": min(fps) if fps else None,
                "frame_to_screen_ms_median": statistics.median(delays) if delays else None,

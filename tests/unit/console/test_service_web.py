@@ -216,3 +216,17 @@ def test_reports_are_listed_and_served_inside_their_directory_only(tmp_path) -> 
     assert "lamb_liver" in rig.client.get("/reports/report/report.md").text
     assert rig.client.get("/reports/../secret.txt").status_code == 404
     assert rig.client.get("/reports/%2e%2e/secret.txt").status_code == 404
+
+
+def test_deploy_yaml_holds_only_valid_overrides() -> None:
+    from common.config import load_config
+    from common.service import DEPLOY_DIR
+
+    assert load_config(ConsoleConfig, DEPLOY_DIR / "console.yaml") == ConsoleConfig()
+
+
+def test_drs_console_refuses_a_public_bind_without_a_token(capsys) -> None:
+    from drs_scan.cli import main
+
+    assert main(["console", "--host", "0.0.0.0", "--port", "1"]) == 1
+    assert "needs a token" in capsys.readouterr().err
