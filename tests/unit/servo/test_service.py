@@ -55,6 +55,27 @@ class Rig:
     def stage(self) -> str:
         return self.svc.controller.stage
 
+    def start_line(self, run_s: float) -> None:
+        """Send a 1 cm line below the start (JSON short form) and run ``run_s``."""
+        self.run(0.1)
+        start, end = self.target_px([0.6, 0.0, 0.1], [0.61, 0.0, 0.1])
+        self.user.publish(KEYS.target, f'{{"start": {start}, "end": {end}}}'.encode())
+        self.run(run_s)
+
+    def ask(self, command: str, args: dict | None = None):
+        """Query ``servo/cmd/<command>`` from the user while servo spins; its Reply."""
+        import threading
+
+        from tests.conftest import wait_for
+
+        result = {}
+        t = threading.Thread(target=lambda: result.update(
+            reply=self.user.query(KEYS.servo_cmd(command), Request(command, args or {}), timeout_s=5.0)))
+        t.start()
+        wait_for(lambda: self.svc.spin_once(0.0) or "reply" in result, 5.0, what=f"{command} reply")
+        t.join()
+        return result["reply"]
+
 
 def test_liveliness_token_is_declared() -> None:
     rig = Rig()
@@ -132,10 +153,7 @@ def test_malformed_inputs_are_counted_and_the_loop_goes_on() -> None:
 
 def test_estop_on_the_bus_aborts_and_stops_twists() -> None:
     rig = Rig(start=(0.6, 0.0, 0.13))
-    rig.run(0.1)
-    start, end = rig.target_px([0.6, 0.0, 0.1], [0.61, 0.0, 0.1])
-    rig.user.publish(KEYS.target, f'{{"start": {start}, "end": {end}}}'.encode())
-    rig.run(0.5)
+    rig.start_line(0.5)
     assert rig.stage() == Stage.APPROACH
     rig.user.publish(KEYS.estop, EStop(True, "test stop", "user"))
     rig.run(0.05)
@@ -160,19 +178,9 @@ def test_robot_io_liveliness_gone_stops_commanding() -> None:
 
 
 def test_status_query_answers_a_snapshot() -> None:
-    import threading
-
     rig = Rig()
     rig.run(0.1)
-    result = {}
-    t = threading.Thread(target=lambda: result.update(
-        reply=rig.user.query(KEYS.servo_cmd("status"), Request("status"), timeout_s=5.0)))
-    t.start()
-    from tests.conftest import wait_for
-
-    wait_for(lambda: rig.svc.spin_once(0.0) or "reply" in result, 5.0, what="status reply")
-    t.join()
-    reply = result["reply"]
+    reply = rig.ask("status")
     assert reply.ok and reply.data["status"]["stage"] == Stage.IDLE
     assert reply.data["jacobian"] == "analytic" and reply.data["robot_alive"] is True
     assert reply.data["missed_messages"] == {}  # the plant's streams arrive whole on the fake bus
@@ -206,23 +214,11 @@ def test_target_refused_when_robot_io_is_absent(missing: str) -> None:
 
 
 def test_abort_query_aborts_the_active_line_and_retracts() -> None:
-    import threading
-
-    from tests.conftest import wait_for
-
     rig = Rig(start=(0.6, 0.0, 0.13))
-    rig.run(0.1)
-    start, end = rig.target_px([0.6, 0.0, 0.1], [0.61, 0.0, 0.1])
-    rig.user.publish(KEYS.target, f'{{"start": {start}, "end": {end}}}'.encode())
-    rig.run(0.3)
+    rig.start_line(0.3)
     assert rig.stage() == Stage.APPROACH
-    result = {}
-    t = threading.Thread(target=lambda: result.update(
-        reply=rig.user.query(KEYS.servo_cmd("abort"), Request("abort", {"reason": "operator abort (test)"}))))
-    t.start()
-    wait_for(lambda: rig.svc.spin_once(0.0) or "reply" in result, 5.0, what="abort reply")
-    t.join()
-    assert result["reply"].ok and result["reply"].data["was_active"] is True
+    reply = rig.ask("abort", {"reason": "operator abort (test)"})
+    assert reply.ok and reply.data["was_active"] is True
     assert rig.stage() == Stage.RETRACT and rig.svc.controller.reason == "operator abort (test)"
     rig.run(3.0, until=lambda: rig.stage() == Stage.ABORTED)
     assert rig.stage() == Stage.ABORTED and "operator abort" in rig.statuses[-1].reason
