@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from common.bus import BusConfig, QoS, ZenohBus  # noqa: E402
 from common.keys import Keys  # noqa: E402
-from common.schemas import EStop, Features, Image, RobotState  # noqa: E402
+from common.schemas import Features, Image, RobotState  # noqa: E402
 from tests import chromium  # noqa: E402
 from tests.conftest import free_port  # noqa: E402
 

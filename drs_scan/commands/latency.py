@@ -53,8 +53,9 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     lcfg = launch.load_launch_config(args.launch_set)
     lcfg.run_dir = args.run_dir
     lcfg.ports = launch.free_ports()
-    if args.services:
-        lcfg.services = args.services
+    # the loop's services as `drs up` starts them, without the console (a web page on a fixed
+    # HTTP port, not part of the loop measured here; name it in --services to include it)
+    lcfg.services = args.services or [s for s in lcfg.services if s != "console"]
     sets = {"robot_io": args.robot_set + ([f"real_time_factor={args.rtf}"] if args.rtf is not None else []),
             "perception": args.perception_set, "servo": args.servo_set}
     lcfg.extra_args = {svc: " ".join(a for s in v for a in ("--set", s)) for svc, v in sets.items() if v}
