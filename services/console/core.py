@@ -43,6 +43,7 @@ class CommandKind(enum.Enum):
     """What a page may ask for."""
 
     LINE = "line"  # send a target line (the same Target as ``drs line``)
+    AREA = "area"  # send a region (the area target of ``drs area``, JSON short form)
     ABORT = "abort"  # abort the active line (servo retracts)
     ESTOP = "estop"  # engage the latched e-stop
     RELEASE_REQUEST = "release_request"  # first step of releasing the e-stop: get a nonce
@@ -114,16 +115,86 @@ def target_from_command(body: dict[str, Any], line_id: str) -> Target:
     optional ``line_id`` (default ``line_id``). Only its form is checked here; servo checks its
     content (inside the image, length, speed limits) and refuses it on its status with the reason,
     as for ``drs line --no-check``."""
-    speed = body.get("speed_mm_s", 5.0)
-    if isinstance(speed, bool) or not isinstance(speed, int | float) or not math.isfinite(speed):
-        raise CommandError(f"speed_mm_s must be a finite number, got {speed!r}")
     fields = {"start_px": _pixel("start", body.get("start")), "end_px": _pixel("end", body.get("end")),
-              "speed_mm_s": float(speed), "line_id": body.get("line_id") or line_id,
-              "sample_id": body.get("tissue", "")}
+              "speed_mm_s": _number("speed_mm_s", body.get("speed_mm_s", 5.0)),
+              "line_id": body.get("line_id") or line_id, "sample_id": body.get("tissue", "")}
     try:
         return codec.from_fields(Target, fields)
     except DecodeError as exc:
         raise CommandError(str(exc)) from exc
+
+
+AREA_SCHEMA = "drs.AreaTarget"
+"""The wire name of an area target (issue 24: ``common.schemas.AreaTarget``). The console sends
+and reads it as its JSON short form, so it needs no class of its own for it."""
+
+
+@dataclass
+class AreaCommand:
+    """A region to raster-scan: ``polygon_px`` (>= 3 vertices, scene px, not closed),
+    ``spacing_mm`` (between rows on the tissue), ``speed_mm_s``, ``line_id``, ``sample_id``."""
+
+    polygon_px: list[list[float]]
+    spacing_mm: float
+    speed_mm_s: float
+    line_id: str
+    sample_id: str
+
+    def payload(self) -> bytes:
+        """The JSON short form servo reads on ``keys.target`` (what ``zenoh put`` would send)."""
+        return json.dumps({"polygon": self.polygon_px, "spacing_mm": self.spacing_mm, "speed_mm_s": self.speed_mm_s,
+                           "id": self.line_id, "tissue": self.sample_id}).encode()
+
+
+def _number(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise CommandError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def area_from_command(body: dict[str, Any], line_id: str) -> AreaCommand:
+    """The area a page's region command asks for: ``polygon`` ``[[u, v], ...]`` (>= 3 vertices),
+    ``spacing_mm``, ``speed_mm_s``, ``tissue`` and an optional ``line_id``. Only its form is
+    checked here; servo checks the region (self-crossing, outside the image, too small or large)
+    and refuses it on its status with the reason."""
+    poly = body.get("polygon")
+    if not isinstance(poly, list) or len(poly) < 3:
+        raise CommandError(f"polygon must be a list of >= 3 [u, v] vertices, got {poly!r}")
+    tissue = body.get("tissue", "")
+    ident = body.get("line_id") or line_id
+    if not isinstance(tissue, str) or not isinstance(ident, str):
+        raise CommandError("tissue and line_id must be strings")
+    return AreaCommand([_pixel(f"polygon[{i}]", p) for i, p in enumerate(poly)],
+                       _number("spacing_mm", body.get("spacing_mm", 2.0)),
+                       _number("speed_mm_s", body.get("speed_mm_s", 5.0)), ident, tissue)
+
+
+def parse_area(payload: bytes) -> AreaCommand | None:
+    """An area target seen on ``keys.target`` (JSON short or long form, or msgpack with the
+    schema name), else None (not an area)."""
+    text = payload.strip()
+    if text.startswith(b"{"):
+        try:
+            body = json.loads(text.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            return None
+    else:
+        try:
+            import msgpack
+
+            body = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+        except Exception:  # noqa: BLE001 - not msgpack: not an area either (the caller counts it)
+            return None
+    if not isinstance(body, dict) or not (body.get("_schema") == AREA_SCHEMA or "polygon" in body
+                                          or "polygon_px" in body):
+        return None
+    try:
+        return area_from_command({"polygon": body.get("polygon", body.get("polygon_px")),
+                                  "spacing_mm": body.get("spacing_mm", 2.0), "speed_mm_s": body.get("speed_mm_s", 5.0),
+                                  "line_id": body.get("id", body.get("line_id", "")),
+                                  "tissue": body.get("tissue", body.get("sample_id", ""))}, "")
+    except CommandError:
+        return None
 
 
 class ReleaseGate:
@@ -219,6 +290,16 @@ class CommandLog:
 # --------------------------------------------------------------------------- state
 
 
+def _decimated(points: collections.deque, most: int) -> list[list[float]]:
+    """At most about ``most`` of ``points`` (evenly taken, the newest always in), as lists."""
+    items = list(points)
+    step = max(1, math.ceil(len(items) / most))
+    out = items[::step]
+    if items and out[-1] is not items[-1]:
+        out.append(items[-1])
+    return [list(p) for p in out]
+
+
 def rejection_reason(status_reason: str, line_id: str) -> str | None:
     """Why servo refused ``line_id``, if ``status_reason`` says it did (servo's notice
     ``target 'ID' rejected: WHY``, the form ``drs line --wait`` follows too)."""
@@ -239,6 +320,7 @@ class LineRecord:
     reason: str = ""
     progress: float = 0.0
     from_console: bool = False
+    polygon_px: list[list[float]] | None = None  # an area target's region
 
 
 @dataclass
@@ -255,6 +337,9 @@ class ConsoleState:
     planned: str = ""  # line id of the path drawn as planned
     track: collections.deque[tuple[float, float]] = field(default_factory=collections.deque)
     intensity: collections.deque[tuple[float, float]] = field(default_factory=collections.deque)
+    spots: collections.deque[tuple[float, float, float]] = field(default_factory=collections.deque)
+    """The map: (u, v, intensity) of each spectrum of the planned line or area, at the light
+    centre (where the probe measures) of the newest valid features."""
     estop_timer: EStopTimer | None = None
     estop_delays_ms: list[float] = field(default_factory=list)
 
@@ -262,6 +347,7 @@ class ConsoleState:
         self._lock = threading.Lock()
         self.track = collections.deque(maxlen=self.cfg.track_max_points)
         self.intensity = collections.deque(maxlen=self.cfg.intensity_max_points)
+        self.spots = collections.deque(maxlen=self.cfg.track_max_points)
         self.estop_timer = EStopTimer(self.cfg.still_speed_mm_s)
 
     # ------------------------------------------------------------------ feeds
@@ -286,12 +372,16 @@ class ConsoleState:
             assert self.estop_timer is not None
             self.estop_timer.engage(self.robot_stamp_ns())
 
-    def on_target(self, t: Target, from_console: bool = False) -> None:
+    def on_target(self, t: Target | AreaCommand, from_console: bool = False) -> None:
         """A target seen on the bus (or just sent): the new planned path."""
         with self._lock:
             rec = self.lines.get(t.line_id)
             if rec is None:
-                rec = LineRecord(t.line_id, list(t.start_px), list(t.end_px), t.speed_mm_s, t.sample_id)
+                if isinstance(t, Target):
+                    rec = LineRecord(t.line_id, list(t.start_px), list(t.end_px), t.speed_mm_s, t.sample_id)
+                else:
+                    rec = LineRecord(t.line_id, t.polygon_px[0], t.polygon_px[-1], t.speed_mm_s, t.sample_id,
+                                     polygon_px=t.polygon_px)
                 self.lines[t.line_id] = rec
                 while len(self.lines) > 50:
                     self.lines.popitem(last=False)
@@ -299,6 +389,7 @@ class ConsoleState:
             if self.planned != t.line_id:
                 self.planned = t.line_id
                 self.track.clear()
+                self.spots.clear()
 
     def on_servo_status(self, st: ServoStatus) -> None:
         with self._lock:
@@ -324,6 +415,9 @@ class ConsoleState:
             self.spectrum = s
             if math.isfinite(s.intensity):
                 self.intensity.append((round(s.stamp_ns / 1e9, 3), round(float(s.intensity), 5)))
+                f = self.features
+                if s.line_id and s.line_id == self.planned and f is not None and f.light_valid:
+                    self.spots.append((round(f.light_px[0], 1), round(f.light_px[1], 1), round(float(s.intensity), 5)))
 
     def set_alive(self, services: list[str]) -> None:
         with self._lock:
@@ -348,7 +442,8 @@ class ConsoleState:
                 "alive": list(self.alive),
                 "planned": self._line_view(self.lines.get(self.planned)),
                 "lines": [self._line_view(r) for r in list(self.lines.values())[-10:]],
-                "track": [list(p) for p in self.track],
+                "track": _decimated(self.track, 600),
+                "spots": _decimated(self.spots, 1500),
                 "spectrum": self._spectrum_view(),
                 "intensity": [list(p) for p in self.intensity],
                 "estop_delay_ms": self.estop_delays_ms[-1] if self.estop_delays_ms else None,
@@ -369,7 +464,7 @@ class ConsoleState:
             return None
         return {"line_id": rec.line_id, "start": rec.start_px, "end": rec.end_px, "speed_mm_s": rec.speed_mm_s,
                 "tissue": rec.sample_id, "state": rec.state, "reason": rec.reason,
-                "progress": round(rec.progress, 4), "from_console": rec.from_console}
+                "progress": round(rec.progress, 4), "from_console": rec.from_console, "polygon": rec.polygon_px}
 
     def _spectrum_view(self) -> dict[str, Any] | None:
         s = self.spectrum

@@ -31,7 +31,9 @@ from .core import (
     CommandLog,
     ConsoleState,
     ReleaseGate,
+    area_from_command,
     command_kind,
+    parse_area,
     target_from_command,
 )
 from .reports import list_reports
@@ -100,7 +102,11 @@ class ConsoleService:
         try:
             t = parse_target(rx.payload)
         except DecodeError as exc:
-            self.decoder.reject(rx.key, str(exc))
+            area = parse_area(rx.payload)  # an area target (issue 24) shares the key
+            if area is None:
+                self.decoder.reject(rx.key, str(exc))
+            elif area.line_id:
+                self.state.on_target(area)
             return
         if t.line_id:  # servo names an unnamed line itself; its status shows it then
             self.state.on_target(t)
@@ -162,6 +168,13 @@ class ConsoleService:
             self.bus.publish(self.keys.target, t)
             return {"line_id": t.line_id, "detail": f"line {t.line_id} {t.start_px} -> {t.end_px} "
                                                     f"at {t.speed_mm_s} mm/s, tissue {t.sample_id or '(robot)'}"}
+        if kind is CommandKind.AREA:
+            area = area_from_command(body, f"console-area-{uuid.uuid4().hex[:8]}")
+            self.state.on_target(area, from_console=True)
+            self.bus.publish(self.keys.target, area.payload())
+            return {"line_id": area.line_id, "detail": f"area {area.line_id} of {len(area.polygon_px)} vertices, "
+                                                       f"{area.spacing_mm} mm spacing at {area.speed_mm_s} mm/s, "
+                                                       f"tissue {area.sample_id or '(robot)'}"}
         if kind is CommandKind.ABORT:
             reply = self.bus.query(self.keys.servo_cmd("abort"),
                                    Request("abort", {"reason": f"operator abort from the console ({origin})"}),

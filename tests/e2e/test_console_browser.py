@@ -4,7 +4,8 @@ supervisord, on free ports; perception played by the oracle, which needs a fract
 networks' CPU on a loaded 2-core machine: ``DRS_TEST_PERCEPTION=perception`` runs the real one,
 whose scans tests/e2e/test_scan_e2e.py covers): the video advances; a line drawn with the mouse on
 the live image is scanned to done; the e-stop pressed mid-scan stops the arm; its release needs
-the confirmation; a bad line is refused with servo's reason. Screenshots of each step go to
+the confirmation; a bad line is refused with servo's reason; a region clicked on the image goes
+out as an area target (refused: too small). Screenshots of each step go to
 ``runs/console-browser/`` (and the test's tmp dir); the figures it measured (browser fps and
 frame-to-screen delay while the scan runs, e-stop delay in robot time) to ``figures.json`` there.
 """
@@ -87,6 +88,15 @@ class Page:
         for i in range(1, steps + 1):
             chain = chain.move_to_element_with_offset(canvas, x0 + (x1 - x0) * i // steps, y0 + (y1 - y0) * i // steps)
         chain.release().perform()
+
+    def click_at(self, p: np.ndarray) -> None:
+        """Click the scene image at pixel ``p``."""
+        from selenium.webdriver.common.action_chains import ActionChains
+
+        canvas = self.d.find_element("id", "scene")
+        w, h = canvas.size["width"], canvas.size["height"]
+        x, y = round(p[0] * w / 640.0 - w / 2), round(p[1] * h / 480.0 - h / 2)
+        ActionChains(self.d).move_to_element_with_offset(canvas, x, y).click().perform()
 
     def click(self, element_id: str) -> None:
         self.d.find_element("id", element_id).click()
@@ -199,10 +209,21 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     assert "minimum" in page.text("message"), page.text("message")
     page.shot("6-refused")
 
+    # 6. a region clicked on the image goes out as an area target; one this small is refused
+    browser.find_element("css selector", "input[name=mode][value=region]").click()
+    for du, dv in ((0, 0), (6, 0), (3, 5), (0, 0)):  # the last click, on the first vertex, closes it
+        page.click_at(start + np.array([du, dv]))
+    assert len(page.js("drsConsole.drawn.polygon")) == 3
+    page.click("start")
+    wait_for(lambda: "refused by servo" in page.text("message") and "area" in page.text("message"), 20, 0.1,
+             "the region's refusal on the page")
+    page.shot("7-region-refused")
+
     # every command the page sent is in the command log, with its origin
     entries = [json.loads(x) for x in (Path(cfg.run_dir) / "logs" / "console-commands.jsonl").read_text().splitlines()]
     kinds = [e["command"] for e in entries]
-    assert kinds.count("line") == 3 and "estop" in kinds and "release_confirm" in kinds, kinds
+    assert kinds.count("line") == 3 and kinds.count("area") == 1, kinds
+    assert "estop" in kinds and "release_confirm" in kinds, kinds
     assert all(e["origin"].startswith("127.0.0.1:") for e in entries), entries
 
     figures = {"perception": PERCEPTION, "load_avg_1min": os.getloadavg()[0],

@@ -57,8 +57,10 @@ function estop() {
 
 function startScan() {
   if (!C.drawn) return;
-  const cmd = {type: "line", start: C.drawn.start, end: C.drawn.end,
-               speed_mm_s: parseFloat($("speed").value), tissue: $("tissue").value};
+  const common = {speed_mm_s: parseFloat($("speed").value), tissue: $("tissue").value};
+  const cmd = C.drawn.polygon
+    ? Object.assign({type: "area", polygon: C.drawn.polygon, spacing_mm: parseFloat($("spacing").value)}, common)
+    : Object.assign({type: "line", start: C.drawn.start, end: C.drawn.end}, common);
   send(cmd).then((r) => {
     if (r.ok) { C.sentLine = r.line_id; say("line " + r.line_id + " sent; waiting for servo", "ok");
                 C.drawn = null; updateDrawn(); }
@@ -117,7 +119,8 @@ function render(s) {
   const progress = Math.max(0, Math.min(1, st.progress || 0));
   $("progress-bar").style.width = (100 * progress).toFixed(1) + "%";
   $("progress-text").textContent = (100 * progress).toFixed(0) + " %";
-  $("line-id").textContent = st.line_id ? "line " + st.line_id : "";
+  $("line-id").textContent = (st.line_id ? "line " + st.line_id : "") +
+    (st.rows ? ` · row ${st.row + 1} of ${st.rows} · area ${(100 * (st.area_done || 0)).toFixed(0)} % done` : "");
   $("reason").textContent = st.reason ? "servo: " + st.reason : "";
   const rb = s.robot;
   $("robot-mode").textContent = rb ? rb.mode + (rb.faults.length ? " (" + rb.faults.join(", ") + ")" : "") : "no robot";
@@ -158,7 +161,7 @@ function renderLineOutcome(s) {
   if (!C.sentLine) return;
   const rec = (s.lines || []).find((l) => l.line_id === C.sentLine);
   if (!rec) return;
-  if (rec.state === "refused") say("line " + rec.line_id + " refused by servo: " + rec.reason, "refused");
+  if (rec.state === "refused") say((rec.polygon ? "area " : "line ") + rec.line_id + " refused by servo: " + rec.reason, "refused");
   else if (rec.state === "done") say("line " + rec.line_id + " done", "ok");
   else if (rec.state === "aborted") say("line " + rec.line_id + " aborted: " + rec.reason, "error");
   else if (rec.state !== "sent") say("line " + rec.line_id + ": " + rec.state + " " +
@@ -263,9 +266,11 @@ function drawOverlay(g, header) {
     g.strokeStyle = p.state === "refused" ? "#ff5050" : (p.state === "done" ? "#7ee787" : "#33e0ff");
     g.lineWidth = 2;
     if (p.state === "refused") g.setLineDash([6, 4]);
-    line(g, p.start[0] * sx, p.start[1] * sy, p.end[0] * sx, p.end[1] * sy);
+    if (p.polygon) polyline(g, p.polygon, sx, sy, true);
+    else line(g, p.start[0] * sx, p.start[1] * sy, p.end[0] * sx, p.end[1] * sy);
     g.restore();
   }
+  if (s && s.spots && s.spots.length) drawSpots(g, s.spots, sx, sy);
   if (s && s.track && s.track.length > 1) {
     g.strokeStyle = "#ff4fd8"; g.lineWidth = 2; g.beginPath();
     s.track.forEach((q, i) => (i ? g.lineTo(q[0] * sx, q[1] * sy) : g.moveTo(q[0] * sx, q[1] * sy)));
@@ -281,14 +286,34 @@ function drawOverlay(g, header) {
     g.strokeStyle = o.light_valid ? "#30ff60" : "#888"; g.lineWidth = 2; g.beginPath();
     g.arc(o.light[0] * sx, o.light[1] * sy, 8, 0, 2 * Math.PI); g.stroke();
   }
-  const d = C.dragging || C.drawn;
+  const d = C.dragging || C.drawn || C.region;
   if (d) {
     g.save(); g.strokeStyle = "#ffd200"; g.lineWidth = 2; g.setLineDash([8, 5]);
-    line(g, d.start[0] * sx, d.start[1] * sy, d.end[0] * sx, d.end[1] * sy); g.restore();
+    if (d.polygon) polyline(g, d.polygon, sx, sy, d !== C.region);
+    else line(g, d.start[0] * sx, d.start[1] * sy, d.end[0] * sx, d.end[1] * sy);
+    g.restore();
   }
 }
 
 function line(g, x0, y0, x1, y1) { g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke(); }
+
+function polyline(g, pts, sx, sy, closed) {
+  g.beginPath();
+  pts.forEach((q, i) => (i ? g.lineTo(q[0] * sx, q[1] * sy) : g.moveTo(q[0] * sx, q[1] * sy)));
+  if (closed) g.closePath();
+  g.stroke();
+}
+
+function drawSpots(g, spots, sx, sy) {
+  // the map filling in: each spectrum's intensity at the light centre, blue (low) to yellow (high)
+  const vals = spots.map((p) => p[2]);
+  const lo = Math.min(...vals), hi = Math.max(...vals), span = Math.max(hi - lo, 1e-9);
+  for (const [u, v, y] of spots) {
+    const t = (y - lo) / span;
+    g.fillStyle = `hsl(${Math.round(240 - 180 * t)}, 90%, ${Math.round(45 + 15 * t)}%)`;
+    g.beginPath(); g.arc(u * sx, v * sy, 3, 0, 2 * Math.PI); g.fill();
+  }
+}
 
 function drawWristPlaceholder() {
   const g = $("wrist").getContext("2d");
@@ -314,19 +339,52 @@ function imagePoint(ev) {
   return [Math.round(u * 10) / 10, Math.round(v * 10) / 10];
 }
 
+function mode() { return document.querySelector("input[name=mode]:checked").value; }
+
 function updateDrawn() {
   const d = C.drawn;
   $("start").disabled = !d;
-  $("drawn").textContent = d ? `line (${d.start}) → (${d.end}) px` : "no line drawn";
+  $("drawn").textContent = d ? (d.polygon ? `region of ${d.polygon.length} vertices` : `line (${d.start}) → (${d.end}) px`)
+    : (C.region ? `region: ${C.region.polygon.length} vertices (click the first vertex or double-click to close)`
+                : (mode() === "region" ? "click the region's vertices" : "no line drawn"));
+}
+
+function closeRegion() {
+  const r = C.region;
+  if (!r) return;
+  const pts = [];
+  for (const p of r.polygon) {  // a double click leaves repeated vertices: drop them
+    const q = pts[pts.length - 1];
+    if (!q || Math.hypot(p[0] - q[0], p[1] - q[1]) > 3) pts.push(p);
+  }
+  if (pts.length >= 3) { C.drawn = {polygon: pts}; C.region = null; }
+  updateDrawn();
+}
+
+function regionClick(p) {
+  const r = C.region || (C.region = {polygon: []});
+  const first = r.polygon[0];
+  if (first && r.polygon.length >= 3 && Math.hypot(p[0] - first[0], p[1] - first[1]) < 8) { closeRegion(); return; }
+  r.polygon.push(p);
+  updateDrawn();
 }
 
 function setupDrawing() {
   const canvas = $("scene");
   canvas.addEventListener("mousedown", (ev) => {
     const p = imagePoint(ev);
-    C.dragging = {start: p, end: p};
     ev.preventDefault();
+    if (mode() === "region") { C.drawn = null; regionClick(p); return; }
+    C.dragging = {start: p, end: p};
   });
+  canvas.addEventListener("dblclick", (ev) => { if (mode() === "region") { ev.preventDefault(); closeRegion(); } });
+  for (const radio of document.querySelectorAll("input[name=mode]")) {
+    radio.addEventListener("change", () => {
+      C.drawn = null; C.region = null; C.dragging = null;
+      $("spacing").disabled = mode() !== "region";
+      updateDrawn();
+    });
+  }
   canvas.addEventListener("mousemove", (ev) => { if (C.dragging) C.dragging.end = imagePoint(ev); });
   window.addEventListener("mouseup", (ev) => {
     if (!C.dragging) return;
@@ -364,7 +422,7 @@ function init() {
   window.addEventListener("keyup", (ev) => { if (ev.code === "Space" || ev.key === " ") ev.preventDefault(); }, true);
   $("start").addEventListener("click", startScan);
   $("abort").addEventListener("click", abortScan);
-  $("clear").addEventListener("click", () => { C.drawn = null; updateDrawn(); });
+  $("clear").addEventListener("click", () => { C.drawn = null; C.region = null; updateDrawn(); });
   $("release").addEventListener("click", askRelease);
   $("release-check").addEventListener("change", (ev) => { $("release-confirm").disabled = !ev.target.checked; });
   $("release-confirm").addEventListener("click", confirmRelease);

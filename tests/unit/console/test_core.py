@@ -183,3 +183,38 @@ def test_state_follows_a_restarted_robot_clock() -> None:
     st.on_robot_state(robot(18_000_000_000))
     st.on_robot_state(robot(5_000_000))  # robot_io reset: its clock starts again
     assert st.robot_stamp_ns() == 5_000_000
+
+
+def test_an_area_command_becomes_the_short_form_servo_reads() -> None:
+    from services.console.core import area_from_command, parse_area
+
+    area = area_from_command({"polygon": [[100, 100], [200, 100], [150, 180.5]], "spacing_mm": 2,
+                              "speed_mm_s": 5, "tissue": "rump_steak"}, "console-area-1")
+    body = json.loads(area.payload())
+    assert body == {"polygon": [[100.0, 100.0], [200.0, 100.0], [150.0, 180.5]], "spacing_mm": 2.0,
+                    "speed_mm_s": 5.0, "id": "console-area-1", "tissue": "rump_steak"}
+    assert parse_area(area.payload()) == area
+    import msgpack
+
+    long_form = msgpack.packb({"_schema": "drs.AreaTarget", "_v": 1, "polygon_px": body["polygon"],
+                               "spacing_mm": 2.0, "speed_mm_s": 5.0, "line_id": "x", "sample_id": ""})
+    assert parse_area(long_form).line_id == "x"  # type: ignore[union-attr]
+    assert parse_area(b'{"start": [1, 2], "end": [3, 4]}') is None and parse_area(b"\xc1junk") is None
+    for bad, why in (({"polygon": [[1, 2], [3, 4]]}, ">= 3"), ({"polygon": [[1, 2], [3, 4], [5, "x"]]}, "finite"),
+                     ({"polygon": [[1, 2], [3, 4], [5, 6]], "spacing_mm": None}, "spacing_mm")):
+        with pytest.raises(CommandError, match=why):
+            area_from_command(bad, "a")
+
+
+def test_the_map_fills_in_with_each_spectrum_at_the_light_centre() -> None:
+    from services.console.core import AreaCommand
+
+    st = ConsoleState(ConsoleConfig())
+    st.on_target(AreaCommand([[10, 10], [100, 10], [50, 90]], 2.0, 5.0, "A1", ""), from_console=True)
+    wl = np.linspace(468, 720, 10)
+    for i, (u, line_id) in enumerate(((30.0, "A1"), (40.0, "A1"), (50.0, "other"))):
+        st.on_features(features(u, 20))
+        st.on_spectrum(Spectrum(i, i, wl, np.zeros(10), 0.1 * (i + 1), "scan", line_id, [0, 0, 0], 20000, "sim"))
+    snap = st.snapshot()
+    assert snap["planned"]["polygon"] == [[10, 10], [100, 10], [50, 90]]
+    assert snap["spots"] == [[31.0, 21.0, 0.1], [41.0, 21.0, 0.2]]  # light centre = tip + 1 in these features

@@ -230,3 +230,16 @@ def test_drs_console_refuses_a_public_bind_without_a_token(capsys) -> None:
 
     assert main(["console", "--host", "0.0.0.0", "--port", "1"]) == 1
     assert "needs a token" in capsys.readouterr().err
+
+
+def test_an_area_goes_out_as_json_and_anyone_s_area_is_the_planned_region() -> None:
+    rig = Rig()
+    r = rig.client.post("/api/command", json={"type": "area", "polygon": [[100, 100], [200, 100], [150, 180]],
+                                              "spacing_mm": 2, "speed_mm_s": 5, "tissue": ""}).json()
+    assert r["ok"]
+    (payload,) = [p for k, p in rig.svc.bus.published if k == KEYS.target]  # type: ignore[attr-defined]
+    assert json.loads(payload)["id"] == r["line_id"] and json.loads(payload)["spacing_mm"] == 2.0
+    rig.system.publish(KEYS.target, b'{"polygon": [[1, 1], [50, 1], [20, 40]], "id": "cli-area"}')
+    planned = rig.client.get("/api/state").json()["planned"]
+    assert planned["line_id"] == "cli-area" and planned["polygon"] == [[1.0, 1.0], [50.0, 1.0], [20.0, 40.0]]
+    assert rig.svc.decoder.total == 0  # an area is not a malformed line
