@@ -1,9 +1,9 @@
 """The console service: wires the core to the bus (the web server is :mod:`.web`).
 
 Subscribes ``keys.robot_state``, ``keys.servo_status``, ``keys.features``, ``keys.target`` (any
-sender's lines, shown as the planned path), ``keys.spectrum``, ``keys.camera_scene`` and
-``keys.camera_wrist`` (newest frame wins); watches ``keys.alive("*")``; publishes ``Target`` on
-``keys.target`` and ``EStop`` on ``keys.estop`` (``QoS.CONTROL``); asks
+sender's lines, shown as the planned path), ``keys.spectrum``, and ``keys.camera_scene`` and
+``keys.camera_wrist`` once a page first watches them (newest frame wins); watches
+``keys.alive("*")``; publishes ``Target`` on ``keys.target`` and ``EStop`` on ``keys.estop`` (``QoS.CONTROL``); asks
 ``keys.servo_cmd("abort")``; declares ``keys.alive("console")``. Malformed input is logged and
 counted, never fatal.
 """
@@ -11,6 +11,7 @@ counted, never fatal.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -81,9 +82,10 @@ class ConsoleService:
             bus.subscribe(keys.features, 8, self._feed(Features, self.state.on_features)),
             bus.subscribe(keys.spectrum, 32, self._feed(Spectrum, self.state.on_spectrum)),
             bus.subscribe(keys.target, 16, self._on_target),
-            bus.subscribe(keys.camera_scene, 2, self._on_frame("scene")),
-            bus.subscribe(keys.camera_wrist, 2, self._on_frame("wrist")),
         ]
+        self._camera_keys = {"scene": keys.camera_scene, "wrist": keys.camera_wrist}
+        self._cameras_lock = threading.Lock()
+        self.video.on_first_listener = self._subscribe_camera
         self.alive_watch = bus.watch_liveliness(keys.alive("*"))
         self.token = bus.declare_token(keys.alive("console"))
 
@@ -110,6 +112,15 @@ class ConsoleService:
             return
         if t.line_id:  # servo names an unnamed line itself; its status shows it then
             self.state.on_target(t)
+
+    def _subscribe_camera(self, camera: str) -> None:
+        """Subscribe to a camera when a page first watches it: until then no frame crosses the
+        link to the console (robot_io sends each subscriber its own copy, ~28 MB/s of rgb8 for
+        the scene camera alone)."""
+        with self._cameras_lock:
+            key = self._camera_keys.pop(camera, None)
+            if key is not None:
+                self._inboxes.append(self.bus.subscribe(key, 2, self._on_frame(camera)))
 
     def _on_frame(self, camera: str) -> Callable[[Received], None]:
         def handle(rx: Received) -> None:

@@ -74,6 +74,9 @@ class VideoHub:
         self._last_ms: dict[str, float] = {}
         self.encoded = dict.fromkeys(CAMERAS, 0)
         self.failed = 0
+        self.on_first_listener: Callable[[str], None] | None = None
+        """Called (outside the lock) when a camera gets its first listener ever."""
+        self._ever: set[str] = set()
 
     def max_fps(self, camera: str) -> float:
         return self.cfg.scene_max_fps if camera == "scene" else self.cfg.wrist_max_fps
@@ -82,6 +85,10 @@ class VideoHub:
         """Call ``notify()`` (from the bus's thread) whenever a new frame of ``camera`` is ready."""
         with self._lock:
             self._listeners[camera].add(notify)
+            first = camera not in self._ever
+            self._ever.add(camera)
+        if first and self.on_first_listener is not None:
+            self.on_first_listener(camera)
 
     def unlisten(self, camera: str, notify: Callable[[], None]) -> None:
         with self._lock:

@@ -189,6 +189,7 @@ def test_video_socket_sends_jpeg_packets_with_the_overlay_and_waits_for_acks() -
 
 def test_frames_nobody_watches_are_not_encoded_and_bad_frames_are_counted() -> None:
     rig = Rig()
+    assert not any(key == KEYS.camera_scene for key, _ in rig.hub.subs)  # no frames cross until a page watches
     rig.system.publish(KEYS.camera_scene, Image.from_array(np.zeros((4, 4, 3), np.uint8), stamp_ns=1, seq=0,
                                                            camera="scene"))
     assert rig.svc.video.encoded["scene"] == 0
