@@ -5,7 +5,7 @@ networks' CPU on a loaded 2-core machine: ``DRS_TEST_PERCEPTION=perception`` run
 whose scans tests/e2e/test_scan_e2e.py covers): the video advances; a line drawn with the mouse on
 the live image is scanned to done; the e-stop pressed mid-scan stops the arm; its release needs
 the confirmation; a bad line is refused with servo's reason; a region clicked on the image goes
-out as an area target (refused: too small). Screenshots of each step go to
+out as an area target. Screenshots of each step go to
 ``runs/console-browser/`` (and the test's tmp dir); the figures it measured (browser fps and
 frame-to-screen delay while the scan runs, e-stop delay in robot time) to ``figures.json`` there.
 """
@@ -209,15 +209,18 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     assert "minimum" in page.text("message"), page.text("message")
     page.shot("6-refused")
 
-    # 6. a region clicked on the image goes out as an area target; one this small is refused
+    # 6. a region clicked on the image goes out as an area target and becomes the planned outline
+    # (too small to scan: a servo with area targets refuses it, one without refuses its form)
     browser.find_element("css selector", "input[name=mode][value=region]").click()
     for du, dv in ((0, 0), (6, 0), (3, 5), (0, 0)):  # the last click, on the first vertex, closes it
         page.click_at(start + np.array([du, dv]))
     assert len(page.js("drsConsole.drawn.polygon")) == 3
     page.click("start")
-    wait_for(lambda: "refused by servo" in page.text("message") and "area" in page.text("message"), 20, 0.1,
-             "the region's refusal on the page")
-    page.shot("7-region-refused")
+    wait_for(lambda: page.text("message").startswith("area ") and "sent" in page.text("message"), 20, 0.1,
+             "the region sent")
+    wait_for(lambda: len(page.js("(drsConsole.state.planned || {}).polygon || []")) == 3, 10, 0.1,
+             "the region as the planned outline")
+    page.shot("7-region")
 
     # every command the page sent is in the command log, with its origin
     entries = [json.loads(x) for x in (Path(cfg.run_dir) / "logs" / "console-commands.jsonl").read_text().splitlines()]

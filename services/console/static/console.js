@@ -62,7 +62,7 @@ function startScan() {
     ? Object.assign({type: "area", polygon: C.drawn.polygon, spacing_mm: parseFloat($("spacing").value)}, common)
     : Object.assign({type: "line", start: C.drawn.start, end: C.drawn.end}, common);
   send(cmd).then((r) => {
-    if (r.ok) { C.sentLine = r.line_id; say("line " + r.line_id + " sent; waiting for servo", "ok");
+    if (r.ok) { C.sentLine = r.line_id; say((cmd.type === "area" ? "area " : "line ") + r.line_id + " sent; waiting for servo", "ok");
                 C.drawn = null; updateDrawn(); }
     else say("refused by the console: " + r.error, "refused");
   });
