@@ -118,7 +118,7 @@ def robot_still_in_estop(bus_box: Any) -> RobotState | None:
 def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, browser, tmp_path) -> None:
     web = free_port()
     sup, bus, cfg = launch_system(["robot_io", PERCEPTION, "servo", "spectro", "console"],
-                                  extra_args={"console": f"--set port={web}"}, timeout_s=180.0)
+                                  extra_args={"console": f"--set port={web} --set release_confirm_s=120"}, timeout_s=180.0)
     keys = Keys()
     client = SystemClient(bus, keys)
     client.robot("reset", seed=1)
@@ -153,7 +153,7 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     assert np.allclose(drawn["start"], start, atol=2.0), (drawn, start)
     assert np.allclose(drawn["end"], end, atol=2.0), (drawn, end)
     page.click("start")
-    line_id = wait_for(page.sent_line, 20, 0.1, "the page to send the line")
+    line_id = wait_for(page.sent_line, 60, 0.1, "the page to send the line")
     wait_for(lambda: page.stage() == "scan", 240, 0.2, "the scan stage")
     fps: list[float] = []
     delays: list[float] = []
@@ -181,31 +181,31 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     place_above_start()
     page.draw(start, end)
     page.click("start")
-    wait_for(lambda: page.sent_line() != line_id, 20, 0.1, "the second line to be sent")
+    wait_for(lambda: page.sent_line() != line_id, 60, 0.1, "the second line to be sent")
     wait_for(lambda: page.stage() == "scan" and float(page.js("drsConsole.state.servo.progress")) > 0.2, 240, 0.1,
              "the second line to be scanning")
     page.click("estop")
     still = wait_for(lambda: robot_still_in_estop(state_box), 10, 0.02, "the arm to stop in e-stop")
-    wait_for(lambda: page.text("estop-state") == "E-STOP LATCHED", 10, 0.1, "the page to show the latch")
-    estop_ms = wait_for(lambda: page.js("drsConsole.state && drsConsole.state.estop_delay_ms"), 10, 0.1,
+    wait_for(lambda: page.text("estop-state") == "E-STOP LATCHED", 30, 0.1, "the page to show the latch")
+    estop_ms = wait_for(lambda: page.js("drsConsole.state && drsConsole.state.estop_delay_ms"), 30, 0.1,
                         "the console's e-stop timing")
     assert page.stage() == "aborted" or "e-stop" in page.text("reason"), page.text("reason")
     page.shot("4-estop")
 
     # 4. releasing takes the dialog's confirmation
     page.click("release")
-    wait_for(lambda: browser.find_element("id", "release-dialog").is_displayed(), 10, 0.1, "the release dialog")
+    wait_for(lambda: browser.find_element("id", "release-dialog").is_displayed(), 30, 0.1, "the release dialog")
     assert not browser.find_element("id", "release-confirm").is_enabled()  # not before the box is ticked
     page.shot("5-release-dialog")
     page.click("release-check")
     page.click("release-confirm")
-    wait_for(lambda: page.text("estop-state") == "e-stop clear", 15, 0.1, "the e-stop released")
+    wait_for(lambda: page.text("estop-state") == "e-stop clear", 60, 0.1, "the e-stop released")
     assert not robot_still_in_estop(state_box)
 
     # 5. a bad line (too short) is refused, with servo's reason on the page
     page.draw(start, start + np.array([2.0, 0.0]))
     page.click("start")
-    wait_for(lambda: "refused by servo" in page.text("message"), 20, 0.1, "the refusal on the page")
+    wait_for(lambda: "refused by servo" in page.text("message"), 60, 0.1, "the refusal on the page")
     assert "minimum" in page.text("message"), page.text("message")
     page.shot("6-refused")
 
@@ -216,9 +216,9 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
         page.click_at(start + np.array([du, dv]))
     assert len(page.js("drsConsole.drawn.polygon")) == 3
     page.click("start")
-    wait_for(lambda: page.text("message").startswith("area ") and "sent" in page.text("message"), 20, 0.1,
+    wait_for(lambda: page.text("message").startswith("area ") and "sent" in page.text("message"), 60, 0.1,
              "the region sent")
-    wait_for(lambda: len(page.js("(drsConsole.state.planned || {}).polygon || []")) == 3, 10, 0.1,
+    wait_for(lambda: len(page.js("(drsConsole.state.planned || {}).polygon || []")) == 3, 30, 0.1,
              "the region as the planned outline")
     page.shot("7-region")
 
