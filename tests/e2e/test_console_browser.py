@@ -118,7 +118,8 @@ def robot_still_in_estop(bus_box: Any) -> RobotState | None:
 def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, browser, tmp_path) -> None:
     web = free_port()
     sup, bus, cfg = launch_system(["robot_io", PERCEPTION, "servo", "spectro", "console"],
-                                  extra_args={"console": f"--set port={web} --set release_confirm_s=120"}, timeout_s=180.0)
+                                  extra_args={"console": f"--set port={web} --set release_confirm_s=120"},
+                                  timeout_s=180.0)
     keys = Keys()
     client = SystemClient(bus, keys)
     client.robot("reset", seed=1)
@@ -196,6 +197,9 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
     page.click("release")
     wait_for(lambda: browser.find_element("id", "release-dialog").is_displayed(), 30, 0.1, "the release dialog")
     assert not browser.find_element("id", "release-confirm").is_enabled()  # not before the box is ticked
+    assert browser.execute_script(  # the e-stop stays on top and clickable while the dialog is open
+        "const b = document.getElementById('estop').getBoundingClientRect();"
+        "return document.elementFromPoint(b.x + b.width / 2, b.y + b.height / 2).closest('#estop') !== null;")
     page.shot("5-release-dialog")
     page.click("release-check")
     page.click("release-confirm")

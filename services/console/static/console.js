@@ -80,7 +80,7 @@ function askRelease() {
     $("release-check").checked = false;
     $("release-confirm").disabled = true;
     $("release-msg").textContent = "Confirm within " + Math.round(r.confirm_s) + " s.";
-    dlg.showModal();
+    dlg.show();  // not modal: a modal dialog would make the e-stop button inert while it is open
   });
 }
 
