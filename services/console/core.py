@@ -342,9 +342,14 @@ class ConsoleState:
     centre (where the probe measures) of the newest valid features."""
     estop_timer: EStopTimer | None = None
     estop_delays_ms: list[float] = field(default_factory=list)
+    notice: str = ""
+    """servo's newest refusal of any target (``target 'ID' rejected: WHY``): the page shows it for a
+    line it sent that no refusal names (one whose id servo could not read)."""
+    notices: int = 0
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
+        self._rejected = 0
         self.track = collections.deque(maxlen=self.cfg.track_max_points)
         self.intensity = collections.deque(maxlen=self.cfg.intensity_max_points)
         self.spots = collections.deque(maxlen=self.cfg.track_max_points)
@@ -394,6 +399,9 @@ class ConsoleState:
     def on_servo_status(self, st: ServoStatus) -> None:
         with self._lock:
             self.servo = st
+            if st.rejected != self._rejected and st.reason.startswith("target ") and " rejected: " in st.reason:
+                self.notice, self.notices = st.reason, self.notices + 1  # servo counts its refusals
+            self._rejected = st.rejected
             for rec in self.lines.values():
                 why = rejection_reason(st.reason, rec.line_id)
                 if why is not None and rec.state == "sent":
@@ -448,6 +456,7 @@ class ConsoleState:
                 "intensity": [list(p) for p in self.intensity],
                 "estop_delay_ms": self.estop_delays_ms[-1] if self.estop_delays_ms else None,
                 "estop_delays_ms": list(self.estop_delays_ms[-20:]),
+                "notice": {"text": self.notice, "n": self.notices},
             }
 
     def _robot_view(self) -> dict[str, Any] | None:

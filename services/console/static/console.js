@@ -61,6 +61,7 @@ function startScan() {
   const cmd = C.drawn.polygon
     ? Object.assign({type: "area", polygon: C.drawn.polygon, spacing_mm: parseFloat($("spacing").value)}, common)
     : Object.assign({type: "line", start: C.drawn.start, end: C.drawn.end}, common);
+  C.noticesAtSend = C.state && C.state.notice ? C.state.notice.n : 0;
   send(cmd).then((r) => {
     if (r.ok) { C.sentLine = r.line_id; say((cmd.type === "area" ? "area " : "line ") + r.line_id + " sent; waiting for servo", "ok");
                 C.drawn = null; updateDrawn(); }
@@ -161,7 +162,9 @@ function renderLineOutcome(s) {
   if (!C.sentLine) return;
   const rec = (s.lines || []).find((l) => l.line_id === C.sentLine);
   if (!rec) return;
-  if (rec.state === "refused") say((rec.polygon ? "area " : "line ") + rec.line_id + " refused by servo: " + rec.reason, "refused");
+  const notice = s.notice || {n: 0};
+  if (rec.state === "sent" && notice.n > (C.noticesAtSend || 0)) say("servo: " + notice.text, "refused");
+  else if (rec.state === "refused") say((rec.polygon ? "area " : "line ") + rec.line_id + " refused by servo: " + rec.reason, "refused");
   else if (rec.state === "done") say("line " + rec.line_id + " done", "ok");
   else if (rec.state === "aborted") say("line " + rec.line_id + " aborted: " + rec.reason, "error");
   else if (rec.state !== "sent") say("line " + rec.line_id + ": " + rec.state + " " +

@@ -121,8 +121,8 @@ def test_rejection_reason_follows_servo_s_notice() -> None:
     assert rejection_reason("target 'ab' rejected: x", "a") is None
 
 
-def status(stage: str, line_id: str, reason: str = "", progress: float = 0.0) -> ServoStatus:
-    return ServoStatus(1, 0, stage, line_id, reason, progress=progress)
+def status(stage: str, line_id: str, reason: str = "", progress: float = 0.0, rejected: int = 0) -> ServoStatus:
+    return ServoStatus(1, 0, stage, line_id, reason, progress=progress, rejected=rejected)
 
 
 def features(u: float, v: float, valid: bool = True) -> Features:
@@ -149,7 +149,8 @@ def test_state_follows_a_line_from_sent_to_done_with_its_travelled_path() -> Non
 def test_state_marks_a_refused_line_with_servo_s_reason_and_keeps_it() -> None:
     st = ConsoleState(ConsoleConfig())
     st.on_target(Target([10, 10], [11, 10], 5.0, "bad"), from_console=True)
-    st.on_servo_status(status(Stage.IDLE, "", "target 'bad' rejected: line is 1.0 px long (minimum 5.0 px)"))
+    why = "target 'bad' rejected: line is 1.0 px long (minimum 5.0 px)"
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1))
     st.on_servo_status(status(Stage.IDLE, "", ""))
     (line,) = st.snapshot()["lines"]
     assert line["state"] == "refused" and "minimum" in line["reason"]
@@ -218,3 +219,14 @@ def test_the_map_fills_in_with_each_spectrum_at_the_light_centre() -> None:
     snap = st.snapshot()
     assert snap["planned"]["polygon"] == [[10, 10], [100, 10], [50, 90]]
     assert snap["spots"] == [[31.0, 21.0, 0.1], [41.0, 21.0, 0.2]]  # light centre = tip + 1 in these features
+
+
+def test_state_keeps_servo_s_newest_refusal_of_any_target() -> None:
+    st = ConsoleState(ConsoleConfig())
+    why = "target '?' rejected: Target: unknown field(s) ['polygon']"
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1))
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1))  # the notice held on status: no new refusal
+    st.on_servo_status(status(Stage.ABORTED, "L", "e-stop: operator", rejected=1))
+    assert st.snapshot()["notice"] == {"text": why, "n": 1}
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=2))  # the same refusal again
+    assert st.snapshot()["notice"]["n"] == 2
