@@ -220,8 +220,7 @@ def test_console_draw_scan_estop_release_and_refusal_in_chromium(launch_system, 
         page.click_at(start + np.array([du, dv]))
     assert len(page.js("drsConsole.drawn.polygon")) == 3
     page.click("start")
-    wait_for(lambda: page.text("message").startswith("area ") and "sent" in page.text("message"), 60, 0.1,
-             "the region sent")
+    wait_for(lambda: page.sent_line().startswith("console-area-"), 60, 0.1, "the region sent")
     wait_for(lambda: len(page.js("(drsConsole.state.planned || {}).polygon || []")) == 3, 30, 0.1,
              "the region as the planned outline")
     page.shot("7-region")
