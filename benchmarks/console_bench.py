@@ -98,10 +98,10 @@ def main() -> int:
         source.start()
         driver = chromium.start_chromium(Path(tmp) / "profile")
         try:
-            wait(lambda: _get(driver, web), 60, "the console page")
+            wait(lambda: _get(driver, web), 180, "the console page")
             js = driver.execute_script
             wait(lambda: js("return window.drsConsole && drsConsole.stats.scene && drsConsole.stats.scene.frames > 30"),
-                 60, "frames in the page")
+                 180, "frames in the page")
             frames0 = js("return drsConsole.stats.scene.frames")
             fps: list[float] = []
             t0 = time.monotonic()
