@@ -124,11 +124,12 @@ class ConsoleService:
 
     def _on_frame(self, camera: str) -> Callable[[Received], None]:
         def handle(rx: Received) -> None:
-            if not self.video.watched(camera):
-                return
+            rx_ms = self.epoch_ms()
+            if not self.video.due(camera, rx_ms):
+                return  # nobody watches, or over the rate: not even decoded
             img = self.decoder.decode(rx.key, rx.payload, Image)
             if img is not None:
-                self.video.on_image(camera, img, self.epoch_ms(), self.state.overlay(), self.state.robot_stamp_ns())
+                self.video.on_image(camera, img, rx_ms, self.state.overlay(), self.state.robot_stamp_ns())
         return handle
 
     # ------------------------------------------------------------------ views

@@ -99,16 +99,21 @@ class VideoHub:
         with self._lock:
             return bool(self._listeners[camera])
 
+    def due(self, camera: str, rx_ms: float) -> bool:
+        """True if a frame of ``camera`` arriving at ``rx_ms`` would be sent (a page watches it and
+        the rate allows): the caller skips decoding the others."""
+        if not self.watched(camera):
+            return False
+        fps = self.max_fps(camera)
+        last = self._last_ms.get(camera)
+        return fps > 0 and (last is None or rx_ms - last >= 1000.0 / fps * 0.9)
+
     def on_image(self, camera: str, img: Image, rx_ms: float, overlay: dict[str, Any],
                  robot_now_ns: int | None = None) -> bool:
         """Encode ``img`` if a page watches and the rate allows; True if a packet was made.
         ``robot_now_ns``: the newest robot time when it arrived (the header's ``age_ms``: robot
         time from render to the console)."""
-        if not self.watched(camera):
-            return False
-        fps = self.max_fps(camera)
-        last = self._last_ms.get(camera)
-        if fps <= 0 or (last is not None and rx_ms - last < 1000.0 / fps * 0.9):
+        if not self.due(camera, rx_ms):
             return False
         try:
             jpeg = encode_jpeg(img, self.cfg.jpeg_quality)

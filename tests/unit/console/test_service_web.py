@@ -244,3 +244,14 @@ def test_an_area_goes_out_as_json_and_anyone_s_area_is_the_planned_region() -> N
     planned = rig.client.get("/api/state").json()["planned"]
     assert planned["line_id"] == "cli-area" and planned["polygon"] == [[1.0, 1.0], [50.0, 1.0], [20.0, 40.0]]
     assert rig.svc.decoder.total == 0  # an area is not a malformed line
+
+
+def test_frames_over_the_rate_are_not_encoded() -> None:
+    from services.console.config import VideoConfig
+    from services.console.video import VideoHub
+
+    hub = VideoHub(VideoConfig(wrist_max_fps=10.0))
+    hub.listen("wrist", lambda: None)
+    img = Image.from_array(np.zeros((8, 8), np.uint8), stamp_ns=0, seq=0, camera="wrist")
+    sent = [hub.on_image("wrist", img, t_ms, {}) for t_ms in (0.0, 33.0, 66.0, 100.0, 133.0, 200.0)]
+    assert sent == [True, False, False, True, False, True] and hub.encoded["wrist"] == 3
