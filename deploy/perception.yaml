@@ -4,11 +4,14 @@
 #
 # The networks' own settings (input sizes, widths, crop placement) travel inside their
 # checkpoints in models_dir; see docs/perception.md.
-device: cpu                 # cpu or cuda (cuda:0, ...)
-num_threads: 1              # torch intra-op threads: 1 beats 2 on 2 shared cores (docs/index.md, e2e p99 50 -> 33 ms)
-num_interop_threads: 1      # torch inter-op threads: the height ensemble's members run in parallel on them
+runtime: onnxruntime        # onnxruntime (the exported models/perception/*.onnx; no torch), openvino, or torch (eager)
+providers:                  # ONNX Runtime execution providers, in order; a GPU host (onnxruntime-gpu installed):
+  - CPUExecutionProvider    #   [CUDAExecutionProvider, CPUExecutionProvider] or TensorrtExecutionProvider first
+provider_options: {}        # per provider, e.g. {CUDAExecutionProvider: {device_id: "0"}}
+device: cpu                 # runtime torch: cpu or cuda (cuda:0, ...); runtime openvino: CPU unless set (GPU, ...)
+num_threads: 1              # intra-op threads: 1 beats 2 on 2 shared cores (docs/index.md, e2e p99 50 -> 33 ms)
+num_interop_threads: 1      # inter-op threads: >= 2 runs the height ensemble's members in parallel (ONNX Runtime)
 models_dir: models/perception
-jit: true  # trace + freeze the networks with TorchScript at start-up (~40 % less CPU time)
 wrist_after_scene: true     # a wrist frame waits for its stamp's scene frame to be processed first (scene camera alive)
 publish_hz: 30.0            # predictions for skipped frames are not published closer than 0.9/publish_hz
 lost_timeout_s: 0.3         # a feature with no accepted detection for this long is published invalid

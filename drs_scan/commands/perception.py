@@ -5,9 +5,9 @@
   (the service never sees truth);
 - ``drs train tip|tip_fine|light|height|spectral|all``: train from scratch, write
   ``models/perception/<task>.pt`` and ``train_<task>.json``;
-- ``drs perception eval --json FILE``: metrics on the held-out samples;
-- ``drs bench perception --json FILE``: per-frame latency and sustained rate on 2 CPU threads
-  (and CUDA when present).
+- ``drs perception eval --json FILE``: metrics on the held-out samples (in the service's runtime);
+- ``drs perception export``: the checkpoints as ONNX files beside them (``services.perception.export``);
+- ``drs bench perception`` is in :mod:`.perception_bench`.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from ._bench_registry import add_bench, emit_json
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +184,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=DEFAULT_DATA)
     p.add_argument("--models", default=DEFAULT_MODELS)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--runtime", default="onnxruntime", choices=["onnxruntime", "openvino", "torch"],
+                   help="what runs the networks (default: the service's, the exported ONNX files)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--limit", type=int, default=0, help="evaluate at most this many scene frames")
     p.set_defaults(func=cmd_eval)
@@ -195,15 +196,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the ensemble checkpoint, e.g. models/perception/height.pt")
     p.set_defaults(func=cmd_ensemble)
 
-    b = add_bench(sub, "perception", "perception latency and rate (all networks + filters)", cmd_bench)
-    b.add_argument("--models", default=DEFAULT_MODELS)
-    b.add_argument("--data", default=DEFAULT_DATA, help="frames to run on (synthetic if absent)")
-    b.add_argument("--frames", type=int, default=200)
-    b.add_argument("--threaded-s", type=float, default=5.0, help="seconds of the threaded 30 Hz run")
-    b.add_argument("--no-jit", action="store_true", help="run the networks eagerly (no TorchScript tracing)")
-    b.add_argument("--threads", type=int, default=2)
-    b.add_argument("--interop-threads", type=int, default=None,
-                   help="torch inter-op threads: the height ensemble's members run in parallel on them")
+    p = pc.add_parser("export", help="export the checkpoints to ONNX beside them (the service's runtime files)")
+    p.add_argument("--models", default=DEFAULT_MODELS)
+    p.add_argument("--kinds", nargs="+", default=None, help="networks to export (default: every checkpoint there)")
+    p.add_argument("--check", action="store_true", help="write nothing: exit 1 if an export is stale or missing")
+    p.set_defaults(func=cmd_export)
 
 
 # ---------------------------------------------------------------------------------- train / eval
@@ -272,15 +269,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """``drs perception eval``: metrics on held-out data; prints (and writes) JSON."""
-    import torch
-
     from services.perception.config import PerceptionConfig
     from services.perception.evaluation import check_targets, evaluate
-    from services.perception.pipeline import Pipeline, set_threads
+    from services.perception.pipeline import Pipeline
 
-    set_threads(args.threads)
-    torch.manual_seed(args.seed)
-    cfg = PerceptionConfig(device=args.device, models_dir=args.models, num_threads=args.threads)
+    cfg = PerceptionConfig(device=args.device, models_dir=args.models, num_threads=args.threads,
+                           runtime=args.runtime)
     pipe = Pipeline.from_config(cfg)
     t0 = time.monotonic()
     metrics = evaluate(
@@ -290,11 +284,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         split=args.split,
         samples=args.samples,
         limit=args.limit,
-        device=args.device,
+        cfg=cfg,
     )
     result = {
         "command": _command_line(args, "perception", "eval"),
         "seed": args.seed,
+        "runtime": pipe.nets.runtime,
         "models": args.models,
         "data": args.data,
         "eval_s": round(time.monotonic() - t0, 1),
@@ -309,6 +304,33 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    """``drs perception export``: ``<kind>.onnx`` + ``<kind>.onnx.json`` beside each checkpoint
+    (``--check``: only report, exit 1 if any is stale or missing)."""
+    from common.errors import ConfigError
+    from services.perception.runtime import KINDS, staleness
+
+    if args.check:
+        kinds = args.kinds or [k for k in KINDS if (Path(args.models) / f"{k}.pt").exists()]
+        bad = []
+        for k in kinds:
+            try:
+                why = staleness(args.models, k)
+            except ConfigError as exc:
+                why = str(exc)
+            if why:
+                bad.append(why)
+            print(f"{k}: {why or 'up to date'}")
+        return 1 if bad else 0
+    from services.perception.export import export_all
+
+    for info in export_all(args.models, args.kinds, command=_command_line(args, "perception", "export")):
+        size = (Path(args.models) / f"{info.kind}.onnx").stat().st_size
+        print(f"{info.kind}: {args.models}/{info.kind}.onnx ({size / 1e6:.2f} MB, input {info.input_shape}, "
+              f"checkpoint {info.checkpoint_sha256[:12]})")
+    return 0
+
+
 def cmd_ensemble(args: argparse.Namespace) -> int:
     """``drs perception ensemble``: one height checkpoint that averages the given members."""
     from services.perception import checkpoint
@@ -320,143 +342,6 @@ def cmd_ensemble(args: argparse.Namespace) -> int:
     model, spec = checkpoint.ensemble(args.members, args.out)
     n = sum(p.numel() for p in model.parameters())
     print(f"{args.out}: height ensemble of {spec.members} ({n} params) from {' '.join(args.members)}")
-    return 0
-
-
-# ---------------------------------------------------------------------------------- benchmark
-
-
-def _bench_frames(data: str, n: int) -> tuple[list[np.ndarray], list[np.ndarray], str]:
-    """Scene and wrist frames from the test split of ``data`` (synthetic if there is none)."""
-    from common.errors import ConfigError
-    from services.perception import synthetic
-    from services.perception.dataset import load_scene, load_wrist
-
-    try:
-        scene, wrist = load_scene(data, "test"), load_wrist(data, "test")
-        k = min(n, len(scene))
-        return [scene.image(i) for i in range(k)], [wrist.images[i % len(wrist)] for i in range(k)], f"{data}/test"
-    except ConfigError as exc:
-        log.warning("no data set for the benchmark (%s): synthetic frames", exc)
-    rng = np.random.default_rng(0)
-    scenes = [synthetic.scene_frame(rng)["rgb"] for _ in range(min(n, 50))]
-    wrists = [synthetic.wrist_frame(rng, float(h), (120, 160)) for h in rng.uniform(-10, 40, len(scenes))]
-    return scenes, wrists, "synthetic"
-
-
-def _bench_device(
-    device: str, args: argparse.Namespace, scenes: list[np.ndarray], wrists: list[np.ndarray]
-) -> dict[str, Any]:
-    """Latency of the full per-frame work (decode, networks, filters, publish) on ``device``."""
-    import torch
-
-    from common.bus import FakeBus, Received
-    from common.codec import encode
-    from common.keys import Keys
-    from common.schemas import Image
-    from services.perception.config import PerceptionConfig
-    from services.perception.pipeline import Pipeline
-    from services.perception.service import bootstrap
-
-    cfg = PerceptionConfig(device=device, models_dir=args.models, num_threads=args.threads,
-                           num_interop_threads=torch.get_num_interop_threads(), jit=not args.no_jit)
-    keys = Keys()
-    pipe = Pipeline.from_config(cfg)
-    svc = bootstrap(cfg, bus=FakeBus(), models=pipe)
-    n = max(args.frames, 10)
-    period_ns = 33_333_333
-    lat = []
-    for i in range(n + 10):
-        stamp = (i + 1) * period_ns
-        s_img = Image.from_array(scenes[i % len(scenes)], stamp_ns=stamp, seq=i, camera="scene")
-        w_img = Image.from_array(wrists[i % len(wrists)], stamp_ns=stamp, seq=i, camera="wrist")
-        s_pay, w_pay = encode(s_img), encode(w_img)
-        t0 = time.perf_counter()
-        svc.handle_frame("scene", Received(keys.camera_scene, s_pay))
-        svc.handle_frame("wrist", Received(keys.camera_wrist, w_pay))
-        svc.infer_once()
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        if i >= 10:
-            lat.append(time.perf_counter() - t0)
-    lat_ms = np.asarray(lat) * 1000.0
-    stats = svc.stats()
-    threaded = _bench_threaded(cfg, pipe, scenes, wrists, args.threaded_s)
-    return {
-        "fps": float(len(lat) / np.sum(lat)),
-        "latency_ms_p50": float(np.percentile(lat_ms, 50)),
-        "latency_ms_p95": float(np.percentile(lat_ms, 95)),
-        "latency_ms_max": float(lat_ms.max()),
-        "frames": len(lat),
-        "tip_detections": stats.get("tip_detections", 0),
-        "light_detections": stats.get("light_detections", 0),
-        **threaded,
-    }
-
-
-def _bench_threaded(
-    cfg: Any, pipe: Any, scenes: list[np.ndarray], wrists: list[np.ndarray], seconds: float
-) -> dict[str, Any]:
-    """The threaded service fed at 30 Hz (wall-paced, stamps 33.3 ms apart): share of frames the
-    networks processed (the rest were published as predictions)."""
-    from common.bus import FakeBus
-    from common.keys import Keys
-    from common.rate import WallRate
-    from common.schemas import Image
-    from services.perception.service import bootstrap
-
-    if seconds <= 0:
-        return {}
-    keys = Keys()
-    bus = FakeBus()
-    outputs = bus.subscribe(keys.features, capacity=100000)
-    svc = bootstrap(cfg, bus=bus, models=pipe)
-    n = int(seconds * 30)
-    with svc:
-        rate = WallRate(30.0)
-        for i in range(n):
-            stamp = (i + 1) * 33_333_333
-            bus.publish(
-                keys.camera_scene, Image.from_array(scenes[i % len(scenes)], stamp_ns=stamp, seq=i, camera="scene")
-            )
-            bus.publish(
-                keys.camera_wrist, Image.from_array(wrists[i % len(wrists)], stamp_ns=stamp, seq=i, camera="wrist")
-            )
-            rate.sleep()
-        deadline = time.monotonic() + 2.0
-        while (svc.scene_slot.ready() or svc.wrist_slot.ready()) and time.monotonic() < deadline:
-            rate.sleep()
-    st = svc.stats()
-    measured, predicted = st.get("features_measured", 0), st.get("features_predicted", 0)
-    return {
-        "threaded_input_hz": 30.0,
-        "threaded_frames": n,
-        "threaded_outputs": len(outputs.drain()),
-        "threaded_measured": measured,
-        "threaded_predicted": predicted,
-        "threaded_measured_fraction": measured / max(1, n),
-    }
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    """``drs bench perception``: CPU (and CUDA) latency percentiles and rates as JSON."""
-    import torch
-
-    from services.perception.pipeline import set_threads
-
-    set_threads(args.threads, args.interop_threads)  # the inter-op pool is sized once, before any use
-    scenes, wrists, source = _bench_frames(args.data, args.frames)
-    result: dict[str, Any] = {
-        "bench": "perception",
-        "frames_from": source,
-        "torch_threads": torch.get_num_threads(),
-        "torch_interop_threads": torch.get_num_interop_threads(),
-        "command": _command_line(args, "bench", "perception"),
-    }
-    result.update({f"cpu_{k}": v for k, v in _bench_device("cpu", args, scenes, wrists).items()})
-    if torch.cuda.is_available():
-        result.update({f"cuda_{k}": v for k, v in _bench_device("cuda", args, scenes, wrists).items()})
-    emit_json(result, args.json)
     return 0
 
 

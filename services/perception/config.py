@@ -135,27 +135,44 @@ class ContactFusionConfig:
     band_mm: float = 1.0
 
 
+RUNTIMES = ("onnxruntime", "openvino", "torch")
+"""Inference runtimes the service can run the networks with (``PerceptionConfig.runtime``)."""
+
+
 @dataclass
 class PerceptionConfig:
     """The perception service (``deploy/perception.yaml``)."""
 
+    runtime: str = "onnxruntime"
+    """What runs the networks (``services.perception.runtime``): ``onnxruntime`` (default; the
+    exported ``<kind>.onnx`` files beside the checkpoints, no torch imported), ``openvino`` (the
+    same files) or ``torch`` (the checkpoints themselves, eager; for training-side tools)."""
+    providers: list[str] = field(default_factory=lambda: ["CPUExecutionProvider"])
+    """ONNX Runtime execution providers in order of preference, e.g. ``[CUDAExecutionProvider,
+    CPUExecutionProvider]`` or ``[TensorrtExecutionProvider, CUDAExecutionProvider,
+    CPUExecutionProvider]`` on a GPU host (with the ``onnxruntime-gpu`` package in place of
+    ``onnxruntime``); each must be available in the installed build."""
+    provider_options: dict[str, dict[str, str]] = field(default_factory=dict)
+    """Options per provider name (ONNX Runtime's own keys, e.g. ``{CUDAExecutionProvider:
+    {device_id: "0"}}``)."""
     device: str = "cpu"
+    """``runtime: torch`` only: torch device (``cpu``, ``cuda``, ``cuda:0``); ``openvino``: its
+    device name (``CPU``, ``GPU``) when not ``cpu``."""
     num_threads: int = 1
-    """torch intra-op threads. The service is pinned to 2 cores, but it shares them with the
+    """Intra-op threads of the runtime (torch, ONNX Runtime, OpenVINO). The service is pinned to 2 cores, but it shares them with the
     twin's rendering and the other services: two intra-op threads then wait for each other at
     every op (the second core is busy), and one thread halved the loop's frame → twist latency
     (p99 50 → 33 ms, ``drs bench latency --perception-set num_threads=1``); alone on its cores,
     two are ~20 % faster (``drs bench perception --threads 2``)."""
     num_interop_threads: int = 1
-    """torch inter-op threads: the members of the traced height ensemble run in parallel on
-    them (:class:`~.nets.MeanEnsemble`); 1 runs them one after the other."""
+    """Inter-op threads: with ONNX Runtime ≥ 2 runs independent branches of a graph in parallel
+    (the height ensemble's members; ``ExecutionMode.ORT_PARALLEL``); 1 runs them one after the
+    other."""
     models_dir: str = "models/perception"
-    jit: bool = True
     wrist_after_scene: bool = True
     """A wrist frame waits for the scene frame of its stamp to be processed first (unless the
     scene camera is more than 1.5 frame periods behind): the one inference thread then never
     runs the height network while a scene frame servo waits for is on its way."""
-    """Trace and freeze the networks with TorchScript at start-up (``pipeline.trace_for_inference``)."""
     publish_hz: float = 30.0
     lost_timeout_s: float = 0.3
     tip_conf_threshold: float = 0.5
@@ -188,6 +205,10 @@ class PerceptionConfig:
     stats_period_s: float = 10.0
 
     def __post_init__(self) -> None:
+        if self.runtime not in RUNTIMES:
+            raise ConfigError(f"runtime must be one of {', '.join(RUNTIMES)}, got {self.runtime!r}")
+        if not self.providers:
+            raise ConfigError("providers must name at least one ONNX Runtime execution provider")
         if self.tip_track_frames < 0 or self.tip_hint_max_age_s < 0:
             raise ConfigError(f"tip_track_frames and tip_hint_max_age_s must be >= 0, "
                               f"got {self.tip_track_frames}, {self.tip_hint_max_age_s}")

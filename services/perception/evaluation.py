@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import checkpoint
+from .config import PerceptionConfig
 from .dataset import SceneSet, load_scene, load_wrist, read_meta
 from .pipeline import Pipeline
 from .spectral import SpectralBaseline
@@ -101,9 +102,10 @@ def evaluate_wrist(
     data_dir: str | Path,
     split: str,
     samples: list[str] | None,
-    device: str = "cpu",
+    cfg: PerceptionConfig | None = None,
 ) -> dict[str, Any]:
-    """Height metrics of the image regressor and of the spectral baseline (if trained)."""
+    """Height metrics of the image regressor and of the spectral baseline (if trained; in
+    ``cfg``'s runtime, default ONNX Runtime)."""
     ws = load_wrist(data_dir, split)
     idx = ws.select(samples)
     pred = np.asarray([pipe.wrist(ws.images[i]) for i in tqdm(idx, desc=f"eval wrist {split}", leave=False)])
@@ -117,7 +119,7 @@ def evaluate_wrist(
     }
     spath = checkpoint.path_for(models_dir, "spectral")
     if ws.spectra is not None and ws.wavelength_nm is not None and spath.exists():
-        base = SpectralBaseline.load(spath, device)
+        base = SpectralBaseline.load(models_dir, cfg)
         sp = base.predict_mm(ws.wavelength_nm, ws.spectra[idx])
         ms = height_metrics(sp, ws.height_mm[idx])
         out.update({"height_mae_mm_spectral": ms["mae_mm_near"], "height_mae_mm_spectral_full": ms["mae_mm"]})
@@ -154,13 +156,14 @@ def evaluate(
     split: str = "test",
     samples: list[str] | None = None,
     limit: int = 0,
-    device: str = "cpu",
+    cfg: PerceptionConfig | None = None,
 ) -> dict[str, Any]:
-    """All metrics on ``split`` of ``data_dir`` (default: the held-out test samples)."""
+    """All metrics on ``split`` of ``data_dir`` (default: the held-out test samples); ``cfg``:
+    the runtime of the spectral baseline (``pipe`` carries the others')."""
     meta = read_meta(data_dir)
     result: dict[str, Any] = {"split": split, "samples": samples or meta.get("samples", {}).get(split, "all")}
     result.update(evaluate_scene(pipe, data_dir, split, samples, limit))
-    result.update(evaluate_wrist(pipe, models_dir, data_dir, split, samples, device))
+    result.update(evaluate_wrist(pipe, models_dir, data_dir, split, samples, cfg))
     return result
 
 

@@ -7,31 +7,31 @@ largest connected component, centre of mass (light centre, area). Wrist frame (g
 ResNet-50 → contact height in mm. All pixel results are ``(u, v)`` in the full scene image.
 
 :class:`Pipeline` implements :class:`Estimator`, the interface the service runs; tests give the
-service a fake :class:`Estimator` instead.
+service a fake :class:`Estimator` instead. The pipeline is plain numpy: each network is a
+:data:`Net`, a callable from a float32 (N, C, H, W) array to the network's raw output array,
+given by the inference runtime the configuration selects (:mod:`.runtime`: ONNX Runtime by
+default, OpenVINO, or the torch modules themselves), so this module never imports torch.
 """
 
 from __future__ import annotations
 
 import logging
-import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
-import torch
-from torch import nn
 
 from common.errors import ConfigError
 
-from . import checkpoint
 from .config import HeightSpec, LightSpec, PerceptionConfig, TipSpec
-from .nets import MeanEnsemble
-from .nets.tip import decode
 from .surface import SurfacePlane
 
 log = logging.getLogger(__name__)
+
+Net = Callable[[np.ndarray], np.ndarray]
+"""One network as the pipeline runs it: float32 (N, C, H, W) input → its raw output array."""
 
 
 @dataclass
@@ -72,11 +72,55 @@ class Estimator(Protocol):
         """Contact height (mm, 0 = standard contact, negative = pressed in) from a grey frame."""
 
 
-def to_tensor(img: np.ndarray, device: str | torch.device = "cpu") -> torch.Tensor:
-    """uint8 (H, W) or (H, W, C) image → float (1, C, H, W) in [0, 1]."""
+def to_input(img: np.ndarray) -> np.ndarray:
+    """uint8 (H, W) or (H, W, C) image → float32 (1, C, H, W) in [0, 1] (contiguous)."""
     arr = img[..., None] if img.ndim == 2 else img
-    t = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).unsqueeze(0)
-    return t.to(device=device, dtype=torch.float32).div_(255.0)
+    out = np.ascontiguousarray(arr.transpose(2, 0, 1)[None], dtype=np.float32)
+    out *= np.float32(1.0 / 255.0)
+    return out
+
+
+def sigmoid(x: np.ndarray) -> np.ndarray:
+    """Logistic function (float32, no overflow warning for large negative logits)."""
+    x = np.asarray(x, np.float32)
+    return np.exp(-np.logaddexp(np.float32(0.0), -x)).astype(np.float32)
+
+
+@dataclass
+class TipDetection:
+    """Decoded detection in network-input pixels: confidence, tip point (x, y), box (x1, y1, x2, y2)."""
+
+    conf: float
+    point: tuple[float, float]
+    box: tuple[float, float, float, float]
+
+
+def decode_tip(out: np.ndarray, stride: int, radius: int = 1) -> TipDetection:
+    """The best detection of a tip head output (1, 7, H, W) (:class:`~.nets.TipDetector`): the
+    most confident cell, its point refined by the objectness-weighted mean of the points of the
+    cells within ``radius`` whose objectness is at least half the best's; the box is the best
+    cell's. Point offset ``sigmoid·2 − 0.5`` cells from the cell's corner, box edges ``exp`` of
+    the log distances (clamped to ±8) in cells; results in input pixels. The numpy twin of
+    :func:`~.nets.tip.decode` (the training side's, torch), tested against it."""
+    o = np.asarray(out, np.float32)[0]
+    h, w = o.shape[1:]
+    obj = sigmoid(o[0])
+    k = int(np.argmax(obj))
+    cy, cx = divmod(k, w)
+    ys = slice(max(0, cy - radius), min(h, cy + radius + 1))
+    xs = slice(max(0, cx - radius), min(w, cx + radius + 1))
+    gy, gx = np.mgrid[ys, xs].astype(np.float32)
+    off = sigmoid(o[1:3, ys, xs]) * np.float32(2.0) - np.float32(0.5)
+    px, py = (gx + off[0]) * stride, (gy + off[1]) * stride
+    wts = obj[ys, xs]
+    wts = wts * (wts >= 0.5 * obj[cy, cx])
+    total = max(float(wts.sum()), 1e-9)
+    point = (float((px * wts).sum() / total), float((py * wts).sum() / total))
+    bx = (cx + float(sigmoid(o[1, cy, cx])) * 2.0 - 0.5) * stride
+    by = (cy + float(sigmoid(o[2, cy, cx])) * 2.0 - 0.5) * stride
+    dist = np.exp(np.clip(o[3:7, cy, cx], -8.0, 8.0)) * stride
+    box = (bx - float(dist[0]), by - float(dist[1]), bx + float(dist[2]), by + float(dist[3]))
+    return TipDetection(float(obj[cy, cx]), point, box)
 
 
 def crop_origin(centre_uv: tuple[float, float], size_hw: tuple[int, int], image_hw: tuple[int, int]) -> tuple[int, int]:
@@ -125,106 +169,39 @@ def largest_blob(
 
 @dataclass
 class Networks:
-    """The loaded networks with their specs (``tip_fine`` optional)."""
+    """The loaded networks (:data:`Net` callables of one runtime) with their specs (``tip_fine``
+    optional); ``runtime`` names what runs them (for logs and benchmarks)."""
 
-    tip: nn.Module
+    tip: Net
     tip_spec: TipSpec
-    light: nn.Module
+    light: Net
     light_spec: LightSpec
-    height: nn.Module
+    height: Net
     height_spec: HeightSpec
-    tip_fine: nn.Module | None = None
+    tip_fine: Net | None = None
+    runtime: str = ""
 
 
-def fuse_for_inference(net: nn.Module) -> nn.Module:
-    """The network with every batch norm folded into the convolution before it (torch.fx), for
-    inference only: the same outputs to float rounding, ~15 % less CPU time for the slim nets
-    (fewer ops, less Python dispatch). An ensemble is fused member by member (fx does not trace
-    through its ``torch.jit.fork`` tasks). A network fx cannot trace is returned unchanged."""
-    from torch.fx.experimental.optimization import fuse
-
-    if isinstance(net, MeanEnsemble):
-        return MeanEnsemble([fuse_for_inference(m) for m in net.members], parallel=net.parallel).eval()
-    try:
-        return fuse(net.eval())
-    except Exception as exc:  # fx tracing limits are not an error of the network: run it unfused
-        log.warning("%s not fused for inference (%s: %s)", type(net).__name__, type(exc).__name__, exc)
-        return net
-
-
-def input_shape(kind: str, spec: Any) -> tuple[int, ...]:
+def input_shape(kind: str, spec: TipSpec | LightSpec | HeightSpec) -> tuple[int, ...]:
     """The (1, C, H, W) input the pipeline gives network ``kind`` (fixed by its spec)."""
-    if kind == "tip":
+    if kind == "tip" and isinstance(spec, TipSpec):
         return (1, 3, *spec.input_hw)
-    if kind == "tip_fine":
+    if kind == "tip_fine" and isinstance(spec, TipSpec):
         return (1, 3, spec.fine_crop_px, spec.fine_crop_px)
-    if kind == "light":
+    if kind == "light" and isinstance(spec, LightSpec):
         return (1, 3, *spec.crop_hw)
-    if kind == "height":
+    if kind == "height" and isinstance(spec, HeightSpec):
         return (1, 1, *spec.input_hw)
-    raise ConfigError(f"no input shape for network kind {kind!r}")
-
-
-def trace_for_inference(net: nn.Module, shape: tuple[int, ...], device: str | torch.device = "cpu",
-                        warmup: int = 3) -> nn.Module:
-    """The network traced with TorchScript on an input of ``shape`` and frozen (weights inlined
-    as constants, conv/add/ReLU fused by the freezing passes), warmed up so the profiling
-    executor has optimised it before the first frame. Same outputs to float rounding and ~40 %
-    less CPU time for the slim nets on one thread (tip 6.9 → 4.1 ms, tip_fine 4.3 → 1.8, light
-    6.4 → 4.7, height 4.4 → 2.5; dispatch of many small ops is most of their cost). Only for a
-    fixed input shape, which every network of the pipeline has. A network that cannot be traced
-    is returned unchanged."""
-    x = torch.zeros(shape, device=device)
-    try:
-        with torch.no_grad(), warnings.catch_warnings():
-            # TorchScript is deprecated in favour of torch.compile, whose Inductor build takes
-            # minutes on 2 cores at every service start; torch is pinned (2.13), so it stays
-            warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
-            traced = torch.jit.freeze(torch.jit.trace(net.eval(), x))
-        with torch.inference_mode():
-            for _ in range(warmup):
-                traced(x)
-    except Exception as exc:  # TorchScript's limits are not an error of the network: run it eagerly
-        log.warning("%s not traced for inference (%s: %s)", type(net).__name__, type(exc).__name__, exc)
-        return net
-    return traced
-
-
-def load_networks(models_dir: str | Path, device: str = "cpu", *, fuse: bool = True, jit: bool = True) -> Networks:
-    """Load ``tip``, ``light``, ``height`` (and ``tip_fine`` if its spec asks) from ``models_dir``;
-    ``fuse`` folds batch norms into convolutions (:func:`fuse_for_inference`), ``jit`` then
-    traces and freezes each network for its input shape (:func:`trace_for_inference`)."""
-
-    def load(kind: str) -> tuple[nn.Module, Any]:
-        net, spec, _ = checkpoint.load(checkpoint.path_for(models_dir, kind), device)
-        if isinstance(net, MeanEnsemble):  # members in parallel where the inter-op pool has room
-            net.parallel = torch.get_num_interop_threads() > 1
-        if fuse:
-            net = fuse_for_inference(net)
-        if jit:
-            net = trace_for_inference(net, input_shape(kind, spec), device)
-        return net, spec
-
-    tip, tip_spec = load("tip")
-    light, light_spec = load("light")
-    height, height_spec = load("height")
-    fine = None
-    if tip_spec.refine:
-        if checkpoint.path_for(models_dir, "tip_fine").exists():
-            fine, _ = load("tip_fine")
-        else:
-            log.warning("%s missing: tip from the coarse stage only", checkpoint.path_for(models_dir, "tip_fine"))
-    return Networks(tip, tip_spec, light, light_spec, height, height_spec, fine)
+    raise ConfigError(f"no input shape for network kind {kind!r} with a {type(spec).__name__}")
 
 
 class Pipeline:
-    """The torch :class:`Estimator`: runs the networks of :class:`Networks` on one frame at a time."""
+    """The :class:`Estimator`: runs the networks of :class:`Networks` on one frame at a time."""
 
     def __init__(
         self,
         nets: Networks,
         *,
-        device: str = "cpu",
         tip_conf_threshold: float = 0.5,
         light_threshold: float = 0.5,
         light_open_px: int = 3,
@@ -234,7 +211,6 @@ class Pipeline:
         self.nets = nets
         self.surface = surface
         """With a plane, the light centre is the image of the mask's centroid on it (:mod:`.surface`)."""
-        self.device = torch.device(device)
         self.tip_conf_threshold = tip_conf_threshold
         self.light_threshold = light_threshold
         self.light_open_px = light_open_px
@@ -242,13 +218,17 @@ class Pipeline:
 
     @classmethod
     def from_config(cls, cfg: PerceptionConfig) -> Pipeline:
-        """Load the networks named by ``cfg`` onto ``cfg.device``."""
-        if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-            raise ConfigError(f"device {cfg.device!r} requested but CUDA is not available")
-        nets = load_networks(cfg.models_dir, cfg.device, jit=cfg.jit)
+        """Load the networks of ``cfg.models_dir`` with the runtime ``cfg.runtime`` selects
+        (:func:`.runtime.load_networks`)."""
+        from .runtime import load_networks
+
+        return cls.with_networks(load_networks(cfg), cfg)
+
+    @classmethod
+    def with_networks(cls, nets: Networks, cfg: PerceptionConfig) -> Pipeline:
+        """A pipeline of ``nets`` with ``cfg``'s thresholds and light-centre setting."""
         return cls(
             nets,
-            device=cfg.device,
             tip_conf_threshold=cfg.tip_conf_threshold,
             light_threshold=cfg.light_threshold,
             light_open_px=cfg.light_open_px,
@@ -256,14 +236,13 @@ class Pipeline:
             surface=surface_of(cfg),
         )
 
-    @torch.inference_mode()
     def detect_tip(self, rgb: np.ndarray) -> tuple[float, tuple[float, float], tuple[float, float, float, float]]:
         """Coarse + fine tip detection: (confidence, point (u, v), box) in frame pixels."""
         spec = self.nets.tip_spec
         ih, iw = rgb.shape[:2]
         h, w = spec.input_hw
         small = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        det = decode(self.nets.tip(to_tensor(small, self.device)), spec.head_stride)[0]
+        det = decode_tip(self.nets.tip(to_input(small)), spec.head_stride)
         sx, sy = iw / w, ih / h
         point = (det.point[0] * sx, det.point[1] * sy)
         box = (det.box[0] * sx, det.box[1] * sy, det.box[2] * sx, det.box[3] * sy)
@@ -271,7 +250,6 @@ class Pipeline:
             point = self._refine_tip(rgb, point, spec)[1]
         return det.conf, point, box
 
-    @torch.inference_mode()
     def track_tip(
         self, rgb: np.ndarray, hint_px: tuple[float, float]
     ) -> tuple[float, tuple[float, float], tuple[float, float, float, float]] | None:
@@ -298,9 +276,7 @@ class Pipeline:
         box = (point[0], point[1], point[0], point[1])
         for k in range(2):
             x0, y0 = crop_origin(point, size, rgb.shape[:2])
-            fine = decode(self.nets.tip_fine(to_tensor(take_crop(rgb, (x0, y0), size), self.device)), spec.head_stride)[
-                0
-            ]
+            fine = decode_tip(self.nets.tip_fine(to_input(take_crop(rgb, (x0, y0), size))), spec.head_stride)
             if k == 0:
                 first_conf = fine.conf
             if fine.conf < self.tip_conf_threshold:
@@ -313,7 +289,6 @@ class Pipeline:
                 break
         return float(first_conf), point, box
 
-    @torch.inference_mode()
     def segment_light(
         self, rgb: np.ndarray, crop_centre_uv: tuple[float, float]
     ) -> tuple[tuple[float, float] | None, float, np.ndarray, tuple[int, int]]:
@@ -321,8 +296,7 @@ class Pipeline:
         area px, crop mask, crop origin)."""
         size = (self.nets.light_spec.crop_hw[0], self.nets.light_spec.crop_hw[1])
         x0, y0 = crop_origin(crop_centre_uv, size, rgb.shape[:2])
-        logits = self.nets.light(to_tensor(take_crop(rgb, (x0, y0), size), self.device))
-        prob = torch.sigmoid(logits)[0, 0].float().cpu().numpy()
+        prob = sigmoid(self.nets.light(to_input(take_crop(rgb, (x0, y0), size)))[0, 0])
         centre, area, mask = largest_blob(prob, self.light_threshold, self.light_open_px, self.light_min_area_px)
         if centre is not None:
             centre = (self.surface.centroid_px(mask, (x0, y0)) if self.surface is not None
@@ -358,11 +332,10 @@ class Pipeline:
         result.light_px, result.light_area_px, result.light_mask, result.crop_xy = light, area, mask, origin
         return result
 
-    @torch.inference_mode()
     def wrist(self, grey: np.ndarray) -> float:
         """Contact height in mm from one grey wrist frame."""
         spec = self.nets.height_spec
-        y = float(self.nets.height(to_tensor(wrist_input(grey, spec), self.device))[0])
+        y = float(np.asarray(self.nets.height(to_input(wrist_input(grey, spec)))).reshape(-1)[0])
         return y * spec.scale_mm + spec.offset_mm
 
 
@@ -386,31 +359,3 @@ def wrist_input(grey: np.ndarray, spec: HeightSpec) -> np.ndarray:
     if list(grey.shape[:2]) != list(spec.input_hw):
         grey = cv2.resize(grey, (spec.input_hw[1], spec.input_hw[0]), interpolation=cv2.INTER_AREA)
     return grey
-
-
-def set_threads(num_threads: int, num_interop_threads: int | None = None) -> None:
-    """Size torch's CPU thread pools: ``num_threads`` intra-op threads (within one op) and
-    ``num_interop_threads`` inter-op threads (the traced height ensemble's members run in
-    parallel on these; default: as many as intra-op)."""
-    torch.set_num_threads(max(1, num_threads))
-    try:
-        torch.set_num_interop_threads(max(1, num_threads if num_interop_threads is None else num_interop_threads))
-    except RuntimeError as exc:  # only settable before the first parallel op
-        log.debug("inter-op threads already fixed: %s", exc)
-
-
-def describe(nets: Networks) -> dict[str, Any]:
-    """Parameter counts and specs (for logs and reports)."""
-
-    def n(m: nn.Module | None) -> int:
-        return sum(p.numel() for p in m.parameters()) if m is not None else 0
-
-    return {
-        "tip_params": n(nets.tip),
-        "tip_fine_params": n(nets.tip_fine),
-        "light_params": n(nets.light),
-        "height_params": n(nets.height),
-        "tip_spec": vars(nets.tip_spec),
-        "light_spec": vars(nets.light_spec),
-        "height_spec": vars(nets.height_spec),
-    }

@@ -40,7 +40,7 @@ from common.schemas import Features, Height, Image
 from common.service import stop_event_on_signals
 
 from .config import PerceptionConfig
-from .pipeline import Estimator, Pipeline, SceneResult, set_threads
+from .pipeline import Estimator, Pipeline, SceneResult
 from .tracking import Estimate, Track
 
 log = logging.getLogger(__name__)
@@ -449,9 +449,8 @@ def _unpack2(est: Estimate | None) -> tuple[list[float], list[float], bool]:
 def bootstrap(
     cfg: PerceptionConfig, *, bus: Bus, models: Estimator | None = None, keys: Keys | None = None
 ) -> PerceptionService:
-    """Build the service on ``bus`` (not started). ``models`` defaults to the torch
-    :class:`Pipeline` loaded from ``cfg.models_dir`` on ``cfg.device``."""
-    set_threads(cfg.num_threads, cfg.num_interop_threads)
+    """Build the service on ``bus`` (not started). ``models`` defaults to the :class:`Pipeline`
+    of ``cfg.models_dir`` in the runtime ``cfg.runtime`` selects (ONNX Runtime: no torch)."""
     estimator = models if models is not None else Pipeline.from_config(cfg)
     return PerceptionService(cfg, bus, estimator, keys or Keys())
 

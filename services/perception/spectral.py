@@ -2,8 +2,9 @@
 
 Input: ``mu_drs`` resampled to ``n_bins`` wavelengths on [``wl_min_nm``, ``wl_max_nm``] and
 standardised per bin with the training set's mean and standard deviation (stored in the
-checkpoint's ``meta["norm"]``). It is evaluated beside the image-based regressor, not used by
-the service.
+checkpoint's ``meta["norm"]`` and copied into its export's metadata). It is evaluated beside the
+image-based regressor, not used by the service; like the service's networks it runs in the
+configured runtime (the exported ``spectral.onnx`` by default, no torch).
 """
 
 from __future__ import annotations
@@ -11,10 +12,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from . import checkpoint
-from .config import SpectralSpec
+from .config import PerceptionConfig, SpectralSpec
+from .pipeline import Net
 
 
 def resample(wavelength_nm: np.ndarray, spectra: np.ndarray, spec: SpectralSpec) -> np.ndarray:
@@ -25,29 +25,38 @@ def resample(wavelength_nm: np.ndarray, spectra: np.ndarray, spec: SpectralSpec)
 
 
 class SpectralBaseline:
-    """A trained 1-D ResNet with its input normalisation."""
+    """A trained 1-D ResNet (a :data:`~.pipeline.Net` on (N, 1, n_bins)) with its input normalisation."""
 
-    def __init__(
-        self, model: torch.nn.Module, spec: SpectralSpec, mean: np.ndarray, std: np.ndarray, device: str = "cpu"
-    ) -> None:
-        self.model, self.spec, self.device = model, spec, device
+    def __init__(self, net: Net, spec: SpectralSpec, mean: np.ndarray, std: np.ndarray) -> None:
+        self.net, self.spec = net, spec
         self.mean, self.std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "cpu") -> SpectralBaseline:
-        """Load ``spectral.pt``."""
-        model, spec, meta = checkpoint.load(path, device)
-        norm = meta.get("norm", {})
-        return cls(model, spec, np.asarray(norm["mean"]), np.asarray(norm["std"]), device)
+    def load(cls, models_dir: str | Path, cfg: PerceptionConfig | None = None) -> SpectralBaseline:
+        """The baseline of ``models_dir`` in ``cfg.runtime`` (default: ONNX Runtime on the CPU):
+        ``spectral.onnx`` with its metadata, or with ``runtime: torch`` ``spectral.pt``."""
+        cfg = cfg or PerceptionConfig(models_dir=str(models_dir))
+        if cfg.runtime == "torch":
+            from . import checkpoint
+            from .torch_nets import TorchNet
 
-    def inputs(self, wavelength_nm: np.ndarray, spectra: np.ndarray) -> torch.Tensor:
-        """The network input (N, 1, n_bins) for raw spectra."""
+            model, spec, meta = checkpoint.load(checkpoint.path_for(models_dir, "spectral"), cfg.device)
+            norm = meta.get("norm", {})
+            return cls(TorchNet(model, cfg.device), spec, np.asarray(norm["mean"]), np.asarray(norm["std"]))
+        from .runtime import ExportInfo, check_fresh, exported_net
+
+        net, spec = exported_net(models_dir, "spectral", cfg)
+        check_fresh(models_dir, ["spectral"])
+        info = ExportInfo.read(models_dir, "spectral")
+        return cls(net, spec, np.asarray(info.norm["mean"]), np.asarray(info.norm["std"]))
+
+    def inputs(self, wavelength_nm: np.ndarray, spectra: np.ndarray) -> np.ndarray:
+        """The network input (N, 1, n_bins) float32 for raw spectra."""
         x = (resample(wavelength_nm, spectra, self.spec) - self.mean) / self.std
-        return torch.from_numpy(x).unsqueeze(1).to(self.device)
+        return np.ascontiguousarray(x[:, None, :], np.float32)
 
-    @torch.inference_mode()
     def predict_mm(self, wavelength_nm: np.ndarray, spectra: np.ndarray, batch: int = 256) -> np.ndarray:
         """Contact height (mm) for each spectrum."""
         x = self.inputs(wavelength_nm, spectra)
-        y = torch.cat([self.model(x[i : i + batch]) for i in range(0, len(x), batch)]).cpu().numpy()
+        y = np.concatenate([np.asarray(self.net(x[i : i + batch])).reshape(-1) for i in range(0, len(x), batch)])
         return y * self.spec.scale_mm + self.spec.offset_mm

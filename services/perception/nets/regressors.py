@@ -42,26 +42,17 @@ class ResNetRegressor(nn.Module):
 class MeanEnsemble(nn.Module):
     """Regressors of one architecture, trained apart, run on the same input: the mean of their
     (N,) outputs. Averaging members whose errors are not fully correlated lowers the error's
-    spread (a deep ensemble); each member keeps its own weights under ``members.<i>``.
+    spread (a deep ensemble); each member keeps its own weights under ``members.<i>``. Exported
+    to ONNX the members are independent branches of one graph, which ONNX Runtime runs in
+    parallel with two or more inter-op threads (``num_interop_threads``, docs/perception.md)."""
 
-    ``parallel``: each member runs as its own ``torch.jit.fork`` task. Eagerly (training,
-    evaluation) the tasks run one after the other; traced with TorchScript they run in parallel
-    on torch's inter-op thread pool, so with two pool threads a two-member ensemble costs about
-    one member's time when a second core is free. With one pool thread the hand-over only costs
-    (traced, 10-25 % slower than the plain loop, docs/perception.md), so it is off by default and
-    the pipeline turns it on when the pool has two or more threads (``load_networks``)."""
-
-    def __init__(self, members: list[nn.Module], *, parallel: bool = False) -> None:
+    def __init__(self, members: list[nn.Module]) -> None:
         super().__init__()
         if not members:
             raise ValueError("an ensemble needs at least one member")
         self.members = nn.ModuleList(members)
-        self.parallel = parallel
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.parallel:
-            tasks = [torch.jit.fork(m, x) for m in self.members]
-            return torch.stack([torch.jit.wait(t) for t in tasks]).mean(0)
         return torch.stack([m(x) for m in self.members]).mean(0)
 
 
