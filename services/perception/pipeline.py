@@ -104,23 +104,23 @@ def decode_tip(out: np.ndarray, stride: int, radius: int = 1) -> TipDetection:
     :func:`~.nets.tip.decode` (the training side's, torch), tested against it."""
     o = np.asarray(out, np.float32)[0]
     h, w = o.shape[1:]
-    obj = sigmoid(o[0])
-    k = int(np.argmax(obj))
+    k = int(np.argmax(o[0]))  # the sigmoid is monotonic: only the best cell's neighbourhood needs it
     cy, cx = divmod(k, w)
     ys = slice(max(0, cy - radius), min(h, cy + radius + 1))
     xs = slice(max(0, cx - radius), min(w, cx + radius + 1))
     gy, gx = np.mgrid[ys, xs].astype(np.float32)
     off = sigmoid(o[1:3, ys, xs]) * np.float32(2.0) - np.float32(0.5)
     px, py = (gx + off[0]) * stride, (gy + off[1]) * stride
-    wts = obj[ys, xs]
-    wts = wts * (wts >= 0.5 * obj[cy, cx])
+    wts = sigmoid(o[0, ys, xs])
+    best = float(sigmoid(o[0, cy, cx]))
+    wts = wts * (wts >= 0.5 * best)
     total = max(float(wts.sum()), 1e-9)
     point = (float((px * wts).sum() / total), float((py * wts).sum() / total))
     bx = (cx + float(sigmoid(o[1, cy, cx])) * 2.0 - 0.5) * stride
     by = (cy + float(sigmoid(o[2, cy, cx])) * 2.0 - 0.5) * stride
     dist = np.exp(np.clip(o[3:7, cy, cx], -8.0, 8.0)) * stride
     box = (bx - float(dist[0]), by - float(dist[1]), bx + float(dist[2]), by + float(dist[3]))
-    return TipDetection(float(obj[cy, cx]), point, box)
+    return TipDetection(best, point, box)
 
 
 def crop_origin(centre_uv: tuple[float, float], size_hw: tuple[int, int], image_hw: tuple[int, int]) -> tuple[int, int]:
@@ -213,6 +213,8 @@ class Pipeline:
         """With a plane, the light centre is the image of the mask's centroid on it (:mod:`.surface`)."""
         self.tip_conf_threshold = tip_conf_threshold
         self.light_threshold = light_threshold
+        t = min(max(light_threshold, 1e-7), 1 - 1e-7)
+        self._light_logit = float(np.log(t / (1.0 - t)))
         self.light_open_px = light_open_px
         self.light_min_area_px = light_min_area_px
 
@@ -296,8 +298,9 @@ class Pipeline:
         area px, crop mask, crop origin)."""
         size = (self.nets.light_spec.crop_hw[0], self.nets.light_spec.crop_hw[1])
         x0, y0 = crop_origin(crop_centre_uv, size, rgb.shape[:2])
-        prob = sigmoid(self.nets.light(to_input(take_crop(rgb, (x0, y0), size)))[0, 0])
-        centre, area, mask = largest_blob(prob, self.light_threshold, self.light_open_px, self.light_min_area_px)
+        logits = np.asarray(self.nets.light(to_input(take_crop(rgb, (x0, y0), size))))[0, 0]
+        # probability >= threshold is logit >= logit(threshold): no sigmoid over the whole map
+        centre, area, mask = largest_blob(logits, self._light_logit, self.light_open_px, self.light_min_area_px)
         if centre is not None:
             centre = (self.surface.centroid_px(mask, (x0, y0)) if self.surface is not None
                       else (centre[0] + x0, centre[1] + y0))

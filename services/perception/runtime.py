@@ -171,8 +171,9 @@ class OpenVinoNet:
             raise ConfigError("runtime openvino needs the openvino package (pip install openvino)") from exc
         device = "CPU" if cfg.device == "cpu" else cfg.device
         core = ov.Core()
+        # f32 throughout: the CPU plugin would otherwise pick bf16 where the CPU has it
         config = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_NUM_THREADS": max(1, cfg.num_threads),
-                  "NUM_STREAMS": 1}
+                  "NUM_STREAMS": 1, "INFERENCE_PRECISION_HINT": "f32"}
         self.compiled = core.compile_model(core.read_model(str(path)), device, config)
         self.request = self.compiled.create_infer_request()
 

@@ -13,7 +13,6 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from common.clock import NS_PER_S
@@ -89,9 +88,17 @@ class Track:
         self.rejected_in_row = 0
 
     def _matrices(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        f1 = np.array([[1.0, dt], [0.0, 1.0]])
-        f = np.kron(np.eye(self.dim), f1)
-        q = Q_discrete_white_noise(dim=2, dt=dt, var=self.accel**2, block_size=self.dim)
+        """Transition ``F`` and process noise ``Q`` over ``dt`` s: per axis ``[[1, dt], [0, 1]]``
+        and the discrete white-noise acceleration block ``var·[[dt⁴/4, dt³/2], [dt³/2, dt²]]``
+        (filterpy's ``Q_discrete_white_noise(dim=2, block_size=dim)``, written out: it cost ~1 ms a
+        call through scipy's ``block_diag``, several times per frame)."""
+        n = 2 * self.dim
+        f, q = np.eye(n), np.zeros((n, n))
+        v = self.accel**2
+        for j in range(0, n, 2):
+            f[j, j + 1] = dt
+            q[j, j], q[j, j + 1], q[j + 1, j + 1] = 0.25 * dt**4 * v, 0.5 * dt**3 * v, dt**2 * v
+            q[j + 1, j] = q[j, j + 1]
         return f, q
 
     def _init(self, stamp_ns: int, z: np.ndarray) -> None:

@@ -1,64 +1,65 @@
-"""The torch pipeline's geometry: coarse → fine tip, light crop placement, coordinates back in
-the full frame, the light hint, the height scale; with stand-in networks of known output."""
+"""The pipeline's geometry: coarse → fine tip, light crop placement, coordinates back in the
+full frame, the light hint, the height scale; with stand-in networks of known output (plain
+numpy callables, as every runtime's networks are to the pipeline)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
-from torch import nn
 
 from services.perception.config import HeightSpec, LightSpec, TipSpec
 from services.perception.pipeline import Networks, Pipeline
 
 
-def head_for(x: float, y: float, stride: int, h: int, w: int) -> torch.Tensor:
-    out = torch.full((1, 7, h // stride, w // stride), -10.0)
+def _logit(p: float) -> float:
+    return float(np.log(p / (1.0 - p)))
+
+
+def head_for(x: float, y: float, stride: int, h: int, w: int) -> np.ndarray:
+    out = np.full((1, 7, h // stride, w // stride), -10.0, np.float32)
     cx, cy = int(x / stride), int(y / stride)
     out[0, 0, cy, cx] = 10.0
-    out[0, 1, cy, cx] = torch.logit(torch.tensor((x / stride - cx + 0.5) / 2))
-    out[0, 2, cy, cx] = torch.logit(torch.tensor((y / stride - cy + 0.5) / 2))
+    out[0, 1, cy, cx] = _logit((x / stride - cx + 0.5) / 2)
+    out[0, 2, cy, cx] = _logit((y / stride - cy + 0.5) / 2)
     out[0, 3:7, cy, cx] = 0.0
     return out
 
 
-class FixedTip(nn.Module):
+class FixedTip:
     """A 'detector' that always sees the tip at (x, y) of its input (None: sees nothing)."""
 
     def __init__(self, xy: tuple[float, float] | None, stride: int = 4) -> None:
-        super().__init__()
         self.xy, self.stride = xy, stride
         self.inputs: list[tuple[int, int]] = []
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        assert img.dtype == np.float32 and img.ndim == 4
         h, w = img.shape[-2:]
         self.inputs.append((h, w))
         if self.xy is None:
-            return torch.full((1, 7, h // self.stride, w // self.stride), -10.0)
+            return np.full((1, 7, h // self.stride, w // self.stride), -10.0, np.float32)
         return head_for(*self.xy, self.stride, h, w)
 
 
-class FixedDisc(nn.Module):
+class FixedDisc:
     """A 'segmenter' that sees a disc of radius 6 at (x, y) of its input crop."""
 
     def __init__(self, xy: tuple[float, float]) -> None:
-        super().__init__()
         self.xy = xy
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
+    def __call__(self, img: np.ndarray) -> np.ndarray:
         h, w = img.shape[-2:]
-        yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+        yy, xx = np.mgrid[:h, :w]
         inside = (xx - self.xy[0]) ** 2 + (yy - self.xy[1]) ** 2 <= 36
-        return torch.where(inside, 10.0, -10.0)[None, None].float()
+        return np.where(inside, 10.0, -10.0)[None, None].astype(np.float32)
 
 
-class Constant(nn.Module):
+class Constant:
     def __init__(self, y: float) -> None:
-        super().__init__()
         self.y = y
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
-        return torch.full((img.shape[0],), self.y)
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        return np.full((img.shape[0],), self.y, np.float32)
 
 
 def make(coarse_xy, fine_xy=(30.25, 20.5), disc_xy=(40.0, 70.0), refine=True) -> tuple[Pipeline, Networks]:

@@ -59,3 +59,20 @@ def test_detector_loss_falls_when_fitting_one_batch() -> None:
         losses.append(float(loss.detach()))
     assert set(parts) == {"obj", "point", "box"}
     assert np.mean(losses[-3:]) < 0.4 * losses[0]
+
+
+def test_the_pipelines_numpy_decode_equals_the_torch_decode() -> None:
+    from services.perception.pipeline import decode_tip
+
+    g = torch.Generator().manual_seed(3)
+    for k in range(20):
+        out = torch.randn((1, 7, 30, 40), generator=g) * 3.0
+        if k % 2:  # a confident cell with confident neighbours, so the weighted mean matters
+            out[0, 0, 10:13, 20:23] = 6.0 + torch.rand((3, 3), generator=g)
+        if k == 4:  # the best cell on the border: a clipped neighbourhood
+            out[0, 0, 0, 39] = 20.0
+        want = decode(out, 4)[0]
+        got = decode_tip(out.numpy(), 4)
+        assert abs(got.conf - want.conf) < 1e-6
+        assert np.allclose(got.point, want.point, atol=1e-4)
+        assert np.allclose(got.box, want.box, atol=1e-3)

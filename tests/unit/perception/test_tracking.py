@@ -116,3 +116,15 @@ def test_a_lost_track_restarts_without_a_velocity_from_across_the_gap() -> None:
     assert t.update(last + 400 * MS, (60.0, 50.0))  # after 0.4 s (> timeout 0.3 s), 40 px away
     est = t.estimate(last + 500 * MS)
     assert est is not None and np.allclose(est.pos, (60.0, 50.0))  # no -100 px/s carried on
+
+
+def test_the_transition_and_process_noise_are_filterpys_white_noise_model() -> None:
+    from filterpy.common import Q_discrete_white_noise
+
+    for dim in (1, 2):
+        t = Track(dim=dim, accel=400.0, meas_sigma=0.8, init_vel_sigma=50.0, gate_sigma=6.0, reinit_after=5,
+                  timeout_s=0.3, max_extrapolation_s=0.15)
+        for dt in (0.0, 1 / 30, 0.1):
+            f, q = t._matrices(dt)
+            assert np.allclose(f, np.kron(np.eye(dim), np.array([[1.0, dt], [0.0, 1.0]])))
+            assert np.allclose(q, Q_discrete_white_noise(dim=2, dt=dt, var=400.0**2, block_size=dim))

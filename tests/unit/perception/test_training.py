@@ -116,21 +116,19 @@ def test_metrics_helpers() -> None:
     assert m["mae_mm_near"] == pytest.approx(0.3) and m["mae_mm"] == pytest.approx((0.1 + 2 + 0.5) / 3)
 
 
-@pytest.mark.parametrize("kind", ["tip", "light", "height", "height_ensemble", "height_ensemble_parallel"])
-def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
+@pytest.mark.parametrize("kind", ["tip", "light", "height", "height_ensemble"])
+def test_fused_networks_give_the_same_outputs(kind) -> None:
     import dataclasses
 
     import torch
 
     from services.perception.checkpoint import SPEC_TYPES, build
-    from services.perception.pipeline import fuse_for_inference, trace_for_inference
+    from services.perception.torch_nets import fuse_for_inference
 
     torch.manual_seed(0)
-    parallel = kind.endswith("_parallel")
-    if kind.startswith("height_ensemble"):  # members fused one by one; parallel: as forked tasks
+    if kind == "height_ensemble":  # members fused one by one
         kind, spec = "height", dataclasses.replace(SPEC_TYPES["height"](), members=2)
         net = build(kind, spec).eval()
-        net.parallel = parallel
     else:
         net = build(kind, SPEC_TYPES[kind]()).eval()
     for m in net.modules():  # non-trivial batch-norm statistics, so the folding matters
@@ -141,16 +139,8 @@ def test_fused_and_traced_networks_give_the_same_outputs(kind) -> None:
     x = torch.rand(shape)
     fused = fuse_for_inference(net)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
-    traced = trace_for_inference(fused, shape)
-    assert isinstance(traced, torch.jit.ScriptModule)
-    forks = str(traced.graph).count("prim::fork") + str(traced.inlined_graph).count("prim::fork")
-    assert (forks > 0) == parallel, "a parallel ensemble's members run as forked tasks, nothing else forks"
     with torch.inference_mode():
-        outs = [net(x), fused(x), traced(x)]
-    as_list = [o if isinstance(o, (tuple, list)) else [o] for o in outs]
-    for u, v, w in zip(*as_list, strict=True):
-        assert torch.allclose(u, v, atol=1e-4, rtol=1e-4)
-        assert torch.allclose(u, w, atol=1e-4, rtol=1e-4)
+        assert torch.allclose(net(x), fused(x), atol=1e-4, rtol=1e-4)
 
 
 def test_extra_data_sets_add_to_the_training_split_only(tiny, tmp_path) -> None:
