@@ -696,9 +696,11 @@ def unhandled_exceptions(log_dir: Path) -> dict[str, int]:
 def write_untrained_models(models_dir: Path) -> Path:
     """Freshly initialised perception networks (tip, light, height; default specs) saved as
     checkpoints in ``models_dir``: the real perception pipeline loads and runs them (its outputs
-    mean nothing). For running perception where weights are not trained yet."""
+    mean nothing), exported to ONNX beside them (the service's runtime files). For running
+    perception where weights are not trained yet."""
     from services.perception import checkpoint
     from services.perception.config import ModelSpecs
+    from services.perception.export import export_all
 
     specs = ModelSpecs()
     models_dir = Path(models_dir)
@@ -706,6 +708,7 @@ def write_untrained_models(models_dir: Path) -> Path:
     for kind, spec in (("tip", specs.tip), ("light", specs.light), ("height", specs.height)):
         checkpoint.save(checkpoint.path_for(models_dir, kind), kind, spec, checkpoint.build(kind, spec),
                         meta={"untrained": True})
+    export_all(models_dir, ["tip", "light", "height"], command="write_untrained_models")
     return models_dir
 
 

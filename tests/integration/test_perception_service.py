@@ -80,10 +80,14 @@ def test_service_over_zenoh_with_fake_estimator(zenoh_pair) -> None:
 
 @pytest.fixture
 def random_models(tmp_path: Path) -> Path:
+    """Random-weight checkpoints exported to ONNX, as ``drs perception export`` ships them."""
+    from services.perception.export import export_all
+
     specs = ModelSpecs()
     for kind, spec in [("tip", specs.tip), ("tip_fine", specs.tip), ("light", specs.light),
                        ("height", specs.height)]:
         checkpoint.save(tmp_path / f"{kind}.pt", kind, spec, checkpoint.build(kind, spec))
+    export_all(tmp_path)
     return tmp_path
 
 
