@@ -1,67 +1,25 @@
-"""The shipped height ensemble alone, as the perception service loads it: one traced forward
-pass (fused, frozen, 1 intra-op thread, batch 1) with its members run one after the other (1
-inter-op thread) and as parallel tasks (2 inter-op threads); for scale one member alone, and
-the ensemble as forked tasks whatever the pool (``forked``: with one pool thread, the hand-over's
-cost).
+"""The shipped height ensemble alone, as the perception service loads it (``height.onnx`` in ONNX
+Runtime, 1 intra-op thread, batch 1): its members one after the other (1 inter-op thread,
+sequential execution) and as parallel branches (2 inter-op threads, ``ORT_PARALLEL``).
 
 ``python benchmarks/height_ensemble.py [--rounds 3] [--iters 300] [--models models/perception]``
 prints JSON: per round and setting the median and p95 (ms, wall), and the medians over rounds.
-Each setting runs in a process of its own (torch sizes its inter-op pool once per process),
-alternating, so the ratio of the two settings within a round is what to read on a noisy machine.
+The two settings alternate round by round in one process (each its own session), so the ratio
+within a round is what to read on a noisy machine.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def measure(models: str, iters: int, interop: int) -> dict[str, float]:
-    """Time the traced ensemble and one traced member in this process (ms, wall)."""
-    sys.path.insert(0, str(ROOT))
-    import torch
-
-    from services.perception import checkpoint
-    from services.perception.pipeline import (
-        fuse_for_inference,
-        input_shape,
-        load_networks,
-        set_threads,
-        trace_for_inference,
-    )
-
-    set_threads(1, interop)
-    ensemble = load_networks(models).height  # as the service loads it (parallel members with interop > 1)
-    net, spec, _ = checkpoint.load(checkpoint.path_for(models, "height"))
-    shape = input_shape("height", spec)
-    member = trace_for_inference(fuse_for_inference(copy.deepcopy(net.members[0])), shape)
-    net.parallel = True  # forked tasks whatever the pool: what they cost with one pool thread
-    forked = trace_for_inference(fuse_for_inference(net), shape)
-    x = torch.rand(shape)
-
-    def timed(f: torch.nn.Module) -> list[float]:
-        out = []
-        with torch.inference_mode():
-            for _ in range(20):
-                f(x)
-            for _ in range(iters):
-                t0 = time.perf_counter()
-                f(x)
-                out.append((time.perf_counter() - t0) * 1e3)
-        return sorted(out)
-
-    ens, one, fork = timed(ensemble), timed(member), timed(forked)
-    return {"ensemble_ms_p50": statistics.median(ens), "ensemble_ms_p95": ens[int(0.95 * len(ens))],
-            "member_ms_p50": statistics.median(one), "forked_ms_p50": statistics.median(fork),
-            "members": len(net.members)}
 
 
 def main() -> int:
@@ -69,23 +27,34 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--iters", type=int, default=300)
     p.add_argument("--models", default=str(ROOT / "models/perception"))
-    p.add_argument("--child-interop", type=int, default=0, help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.child_interop:
-        print(json.dumps(measure(args.models, args.iters, args.child_interop)))
-        return 0
+    sys.path.insert(0, str(ROOT))
+    from services.perception.config import PerceptionConfig
+    from services.perception.runtime import ExportInfo, OrtNet, onnx_path
+
+    info = ExportInfo.read(args.models, "height")
+    x = np.random.default_rng(0).random([int(d) for d in info.input_shape]).astype(np.float32)
+    nets = {f"interop_{i}": OrtNet(onnx_path(args.models, "height"),
+                                   PerceptionConfig(models_dir=args.models, num_threads=1, num_interop_threads=i))
+            for i in (1, 2)}
     rounds = []
     for _ in range(args.rounds):
         row = {}
-        for interop in (1, 2):
-            out = subprocess.run([sys.executable, __file__, "--child-interop", str(interop), "--iters", str(args.iters),
-                                  "--models", args.models], check=True, capture_output=True, text=True).stdout
-            row[f"interop_{interop}"] = json.loads(out)
+        for name, net in nets.items():
+            for _ in range(20):
+                net(x)
+            ms = []
+            for _ in range(args.iters):
+                t0 = time.perf_counter()
+                net(x)
+                ms.append((time.perf_counter() - t0) * 1e3)
+            row[name] = {"ensemble_ms_p50": float(np.percentile(ms, 50)),
+                         "ensemble_ms_p95": float(np.percentile(ms, 95))}
         rounds.append(row)
-    summary = {f"interop_{i}_{k}": statistics.median(r[f"interop_{i}"][k] for r in rounds)
-               for i in (1, 2) for k in ("ensemble_ms_p50", "member_ms_p50", "forked_ms_p50")}
+    summary = {f"{n}_{k}": statistics.median(r[n][k] for r in rounds) for n in nets
+               for k in ("ensemble_ms_p50", "ensemble_ms_p95")}
     print(json.dumps({"bench": "height_ensemble", "command": " ".join(["python", *sys.argv]),
-                      "rounds": rounds, "median": summary}, indent=2))
+                      "members": info.spec.get("members"), "rounds": rounds, "median": summary}, indent=2))
     return 0
 
 

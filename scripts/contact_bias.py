@@ -15,13 +15,13 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from services.perception.config import PerceptionConfig  # noqa: E402
 from services.perception.dataset import load_scene  # noqa: E402
 from services.perception.evaluation import frame_errors  # noqa: E402
-from services.perception.pipeline import Pipeline, load_networks  # noqa: E402
+from services.perception.pipeline import Pipeline  # noqa: E402
 
 
 def main() -> int:
@@ -31,8 +31,7 @@ def main() -> int:
     ap.add_argument("--models", default="models/perception")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    pipe = Pipeline(load_networks(args.models))
+    pipe = Pipeline.from_config(PerceptionConfig(models_dir=args.models, num_threads=args.threads))
     scene = load_scene(args.data, args.split)
     rows: dict[str, dict[str, list[np.ndarray]]] = defaultdict(lambda: defaultdict(list))
     for i in range(len(scene)):

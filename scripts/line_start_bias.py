@@ -16,13 +16,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from drs_scan.trials import TrialConfig, plan_trials  # noqa: E402
 from services.perception.config import PerceptionConfig  # noqa: E402
-from services.perception.pipeline import Pipeline, load_networks, surface_of  # noqa: E402
+from services.perception.pipeline import Pipeline  # noqa: E402
 from services.robot_io.sim.twin import MujocoTwin  # noqa: E402
 
 
@@ -36,9 +35,8 @@ def main() -> int:
     ap.add_argument("--light-centre", choices=["image", "surface"], default="image",
                     help="perception's light_centre (surface: the centroid on the tissue plane)")
     args = ap.parse_args()
-    torch.set_num_threads(2)
-    surface = surface_of(PerceptionConfig(light_centre=args.light_centre))
-    pipe = Pipeline(load_networks(args.models), surface=surface)
+    pipe = Pipeline.from_config(PerceptionConfig(models_dir=args.models, num_threads=2,
+                                                 light_centre=args.light_centre))
     out: dict[str, dict[str, object]] = {}
     with MujocoTwin() as twin:
         for sample in args.samples:

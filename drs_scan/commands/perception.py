@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-
 log = logging.getLogger(__name__)
 
 DEFAULT_DATA = "data/perception"

@@ -159,11 +159,11 @@ class PerceptionConfig:
     """``runtime: torch`` only: torch device (``cpu``, ``cuda``, ``cuda:0``); ``openvino``: its
     device name (``CPU``, ``GPU``) when not ``cpu``."""
     num_threads: int = 1
-    """Intra-op threads of the runtime (torch, ONNX Runtime, OpenVINO). The service is pinned to 2 cores, but it shares them with the
-    twin's rendering and the other services: two intra-op threads then wait for each other at
-    every op (the second core is busy), and one thread halved the loop's frame → twist latency
-    (p99 50 → 33 ms, ``drs bench latency --perception-set num_threads=1``); alone on its cores,
-    two are ~20 % faster (``drs bench perception --threads 2``)."""
+    """Intra-op threads of the runtime (torch, ONNX Runtime, OpenVINO). The service is pinned to 2
+    cores, but it shares them with the twin's rendering and the other services: two intra-op
+    threads then wait for each other at every op (the second core is busy), and one thread halved
+    the loop's frame → twist latency (p99 50 → 33 ms with torch, ``drs bench latency
+    --perception-set num_threads=1``); alone on its cores, two are ~20 % faster."""
     num_interop_threads: int = 1
     """Inter-op threads: with ONNX Runtime ≥ 2 runs independent branches of a graph in parallel
     (the height ensemble's members; ``ExecutionMode.ORT_PARALLEL``); 1 runs them one after the

@@ -62,7 +62,8 @@ def set_threads(num_threads: int, num_interop_threads: int | None = None) -> Non
         log.debug("inter-op threads already fixed: %s", exc)
 
 
-def load_modules(models_dir: str | Path, device: str = "cpu", *, fuse: bool = True) -> dict[str, tuple[nn.Module, object]]:
+def load_modules(models_dir: str | Path, device: str = "cpu", *,
+                 fuse: bool = True) -> dict[str, tuple[nn.Module, object]]:
     """``{kind: (module in eval mode, spec)}`` for ``tip``, ``light``, ``height`` and (when the
     tip's spec asks and it exists) ``tip_fine``; ``fuse``: batch norms folded (:func:`fuse_for_inference`)."""
     out: dict[str, tuple[nn.Module, object]] = {}

@@ -1,5 +1,6 @@
-"""``drs train``, ``drs perception eval`` and ``drs bench perception`` end to end on a tiny
-synthetic data set (a couple of steps each: this checks the wiring, not the accuracy)."""
+"""``drs train``, ``drs perception export``, ``drs perception eval`` and ``drs bench perception``
+end to end on a tiny synthetic data set (a couple of steps each: this checks the wiring, not the
+accuracy); the benchmark's default frames rendered by the twin."""
 
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ def trained(tmp_path_factory):
                        ("height", "input_hw=[32,32]"), ("spectral", "n_bins=32")]:
         assert main(["train", task, *common, "--spec", spec]) == 0
         assert (models / f"{task}.pt").exists() and (models / f"train_{task}.json").exists()
+    assert main(["perception", "export", "--models", str(models)]) == 0
+    assert main(["perception", "export", "--check", "--models", str(models)]) == 0
     return data, models
 
 
@@ -46,6 +49,21 @@ def test_bench_reports_cpu_latency_and_rate(trained, tmp_path) -> None:
     res = json.loads(out.read_text())
     assert res["cpu_fps"] > 0 and res["cpu_latency_ms_p95"] >= res["cpu_latency_ms_p50"] > 0
     assert res["cpu_threaded_frames"] == 9
+    assert res["runtime"] == "onnxruntime" and set(res["runtimes"]) == {"onnxruntime", "torchscript"}
+    assert res["torchscript_latency_ms_p95"] == res["runtimes"]["torchscript"]["latency_ms_p95"] > 0
+    assert res["cpu_latency_ms_p95"] == res["runtimes"]["onnxruntime"]["latency_ms_p95"]
+    for r in res["runtimes"].values():
+        assert r["frames"] == 10 and r["network_ms"]["light"]["calls"] > 0
+    assert res["frames_from"].startswith(f"data set {data}")
+
+
+def test_bench_renders_its_own_twin_frames_without_a_data_set(tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "perception", "--frames", "6", "--distinct-frames", "3", "--runtimes", "onnxruntime",
+                 "--threaded-s", "0", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["frames_from"].startswith("rendered by the twin, seed 100: 3 scene + 3 wrist frames of lamb_liver")
+    assert res["runtimes"]["onnxruntime"]["frames"] == 6 and "torchscript_latency_ms_p95" not in res
 
 
 @pytest.mark.parametrize("text", ["0.5", "a,b", "1.2,0.5", "0,1", "1,2,3"])
