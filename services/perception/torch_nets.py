@@ -27,7 +27,7 @@ class TorchNet:
     on ``device``)."""
 
     def __init__(self, module: nn.Module, device: str | torch.device = "cpu") -> None:
-        self.module = module.eval()
+        self.module = module.eval() if isinstance(module, nn.Module) else module  # or any tensor callable
         self.device = torch.device(device)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ import pytest
 
 from services.perception.config import PerceptionConfig
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(600)]
 MODELS = Path(__file__).resolve().parents[2] / "models" / "perception"
 ATOL = 1e-4
 

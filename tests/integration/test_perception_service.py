@@ -91,6 +91,7 @@ def random_models(tmp_path: Path) -> Path:
     return tmp_path
 
 
+@pytest.mark.timeout(600)  # the fixture exports four networks
 def test_service_process_starts_publishes_and_stops_cleanly(random_models: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, DRS_LOG_LEVEL="WARNING")

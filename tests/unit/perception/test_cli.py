@@ -12,6 +12,9 @@ from drs_scan.cli import main
 from services.perception.evaluation import TARGETS
 from services.perception.synthetic import write_synthetic
 
+# the module's fixture trains and exports five networks: minutes on 2 shared cores under load
+pytestmark = pytest.mark.timeout(900)
+
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
