@@ -84,8 +84,8 @@ def build(name: str, cfg: PerceptionConfig, *, aoti_cache: Path = Path("runs/aot
         set_threads(cfg.num_threads, cfg.num_interop_threads)
         modules = load_modules(cfg.models_dir, fuse=True)
         if name == "torchscript":
-            nets = networks_of(modules, lambda k, m: TorchNet(trace_for_inference(m, input_shape(k, modules[k][1]))),
-                               runtime=name)
+            nets = networks_of(modules, lambda k, m: TorchNet(trace_for_inference(
+                m, input_shape(k, modules[k][1]))), runtime=name)  # type: ignore[arg-type]
         elif name == "aoti":
             compile_s: dict[str, float] = {}
 

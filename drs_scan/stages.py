@@ -136,16 +136,16 @@ def run_stages(frames: int = 150, seed: int = 100, models_dir: str = "models/per
                 perception.handle_frame("scene", s_rx)
                 perception.handle_frame("wrist", w_rx)
                 row["decode"] = (time.perf_counter() - t0) * 1000.0
-                for v in net_ms.values():
-                    v.clear()
+                for calls in net_ms.values():
+                    calls.clear()
                 est.ms = 0.0
                 t0 = time.perf_counter()
                 perception.infer_once()
                 infer = (time.perf_counter() - t0) * 1000.0
                 nets_total = 0.0
-                for kind, v in net_ms.items():
-                    row[f"net_{kind}"] = float(sum(v))
-                    nets_total += float(sum(v))
+                for kind, calls in net_ms.items():
+                    row[f"net_{kind}"] = float(sum(calls))
+                    nets_total += float(sum(calls))
                 row["prepost"] = est.ms - nets_total
                 row["filters_publish"] = infer - est.ms
                 t0 = time.perf_counter()
@@ -158,8 +158,8 @@ def run_stages(frames: int = 150, seed: int = 100, models_dir: str = "models/per
                     row["twist_delivery"] = _hop(tx, inboxes[keys.twist], keys.twist, got[-1].payload, QoS.CONTROL)[0]
                 row["total"] = sum(row.values())
                 if i >= 10:
-                    for k, v in row.items():
-                        rows.setdefault(k, []).append(v)
+                    for stage, ms in row.items():
+                        rows.setdefault(stage, []).append(ms)
     finally:
         gen.close()
         servo.close()

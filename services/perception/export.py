@@ -2,7 +2,7 @@
 
 Each ``<kind>.pt`` of ``models_dir`` becomes ``<kind>.onnx`` beside it (the network in eval mode,
 float32, exported with ``torch.onnx.export(dynamo=True)``, i.e. through ``torch.export``; the
-input shape fixed by the spec as the pipeline feeds it, the spectral baseline's batch dynamic)
+input shape fixed by the spec as the pipeline feeds it, batch 1: no symbolic shapes to trace)
 and ``<kind>.onnx.json`` (:class:`~.runtime.ExportInfo`, with the checkpoint's SHA-256 so that a
 retrained checkpoint makes the export stale: :func:`~.runtime.check_fresh`). Each export is
 checked against the torch module on a random input before it is written (max abs difference
@@ -35,12 +35,12 @@ PARITY_ATOL = 1e-4
 INPUT_NAME = "x"
 
 
-def example_input(kind: str, spec: Any, batch: int = 1) -> torch.Tensor:
-    """A random input of the shape the pipeline gives ``kind`` (the spectral baseline: ``batch``
-    standardised spectra)."""
+def example_input(kind: str, spec: Any) -> torch.Tensor:
+    """A random input of the shape the pipeline gives ``kind`` (the spectral baseline: one
+    standardised spectrum)."""
     g = torch.Generator().manual_seed(0)
     if kind == "spectral":
-        return torch.randn((batch, 1, spec.n_bins), generator=g)
+        return torch.randn((1, 1, spec.n_bins), generator=g)
     return torch.rand(input_shape(kind, spec), generator=g)
 
 
@@ -52,20 +52,18 @@ def export_one(models_dir: str | Path, kind: str, command: str = "") -> ExportIn
         logging.getLogger(name).setLevel(logging.WARNING)
     ckpt = checkpoint.path_for(models_dir, kind)
     net, spec, meta = checkpoint.load(ckpt)
-    x = example_input(kind, spec, batch=4)
-    dynamic = {INPUT_NAME: {0: torch.export.Dim("batch", min=1, max=4096)}} if kind == "spectral" else None
+    x = example_input(kind, spec)
     out = onnx_path(models_dir, kind)
     with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=UserWarning)  # the exporter's own progress chatter
         tmp_out = Path(tmp) / out.name
-        program = torch.onnx.export(net, (x if kind == "spectral" else x[:1],), input_names=[INPUT_NAME],
-                                    output_names=["y"], opset_version=OPSET, dynamo=True, external_data=False,
-                                    dynamic_shapes=dynamic, optimize=True)
+        program = torch.onnx.export(net, (x,), input_names=[INPUT_NAME], output_names=["y"], opset_version=OPSET,
+                                    dynamo=True, external_data=False, optimize=True)
         if program is None:  # pragma: no cover - dynamo=True always returns the program
             raise ConfigError(f"{kind}: torch.onnx.export returned nothing")
         program.save(str(tmp_out), external_data=False)
         onnx.checker.check_model(str(tmp_out))
-        _check_parity(tmp_out, net, x if kind == "spectral" else x[:1], kind)
+        _check_parity(tmp_out, net, x, kind)
         out.write_bytes(tmp_out.read_bytes())
     norm = {}
     if kind == "spectral":
@@ -74,7 +72,7 @@ def export_one(models_dir: str | Path, kind: str, command: str = "") -> ExportIn
         kind=kind,
         spec=dataclasses.asdict(spec),
         input_name=INPUT_NAME,
-        input_shape=["batch", 1, spec.n_bins] if kind == "spectral" else list(input_shape(kind, spec)),
+        input_shape=[1, 1, spec.n_bins] if kind == "spectral" else list(input_shape(kind, spec)),
         checkpoint=ckpt.name,
         checkpoint_sha256=sha256_of(ckpt),
         onnx_sha256=sha256_of(out),

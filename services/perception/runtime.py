@@ -66,7 +66,7 @@ class ExportInfo:
     spec: dict[str, Any]
     input_name: str
     input_shape: list[int | str]
-    """Fixed dimensions, or a name for a dynamic one (the spectral baseline's batch)."""
+    """Its dimensions (all fixed; a name would stand for a dynamic one)."""
     checkpoint: str
     """File name of the checkpoint it was exported from (beside it in the same directory)."""
     checkpoint_sha256: str

@@ -27,8 +27,9 @@ def resample(wavelength_nm: np.ndarray, spectra: np.ndarray, spec: SpectralSpec)
 class SpectralBaseline:
     """A trained 1-D ResNet (a :data:`~.pipeline.Net` on (N, 1, n_bins)) with its input normalisation."""
 
-    def __init__(self, net: Net, spec: SpectralSpec, mean: np.ndarray, std: np.ndarray) -> None:
-        self.net, self.spec = net, spec
+    def __init__(self, net: Net, spec: SpectralSpec, mean: np.ndarray, std: np.ndarray, batch: int = 256) -> None:
+        self.net, self.spec, self.batch = net, spec, batch
+        """``batch``: spectra per network call (1 for an export of fixed batch 1)."""
         self.mean, self.std = np.asarray(mean, np.float32), np.asarray(std, np.float32)
 
     @classmethod
@@ -48,15 +49,16 @@ class SpectralBaseline:
         net, spec = exported_net(models_dir, "spectral", cfg)
         check_fresh(models_dir, ["spectral"])
         info = ExportInfo.read(models_dir, "spectral")
-        return cls(net, spec, np.asarray(info.norm["mean"]), np.asarray(info.norm["std"]))
+        batch = int(info.input_shape[0]) if isinstance(info.input_shape[0], int) else 256
+        return cls(net, spec, np.asarray(info.norm["mean"]), np.asarray(info.norm["std"]), batch)
 
     def inputs(self, wavelength_nm: np.ndarray, spectra: np.ndarray) -> np.ndarray:
         """The network input (N, 1, n_bins) float32 for raw spectra."""
         x = (resample(wavelength_nm, spectra, self.spec) - self.mean) / self.std
         return np.ascontiguousarray(x[:, None, :], np.float32)
 
-    def predict_mm(self, wavelength_nm: np.ndarray, spectra: np.ndarray, batch: int = 256) -> np.ndarray:
+    def predict_mm(self, wavelength_nm: np.ndarray, spectra: np.ndarray) -> np.ndarray:
         """Contact height (mm) for each spectrum."""
-        x = self.inputs(wavelength_nm, spectra)
+        x, batch = self.inputs(wavelength_nm, spectra), self.batch
         y = np.concatenate([np.asarray(self.net(x[i : i + batch])).reshape(-1) for i in range(0, len(x), batch)])
         return y * self.spec.scale_mm + self.spec.offset_mm

@@ -66,7 +66,7 @@ def test_the_export_equals_the_torch_module_on_twin_frames(twin_inputs, kind, ru
     reference = TorchNet(module)  # unfused, as trained
     net, _ = exported_net(MODELS, kind, PerceptionConfig(models_dir=str(MODELS), runtime=runtime))
     x = twin_inputs[kind]
-    batches = [x] if kind == "spectral" else [x[i : i + 1] for i in range(len(x))]  # the image nets: batch 1
+    batches = [x[i : i + 1] for i in range(len(x))]  # batch 1, as exported
     wants = []
     for b in batches:
         want, got = reference(b), np.asarray(net(b))
