@@ -1,6 +1,7 @@
 """How soon the perception service is ready: wall seconds from starting ``python -m
 services.perception`` (the shipped weights, its deploy/perception.yaml) to its liveliness token
-and to its first valid features (tip and light both valid), fed twin-rendered scene and wrist
+and to its first valid features (tip and light both valid), and the CPU seconds it had used by
+then (user + system), fed twin-rendered scene and wrist
 frames at 30 Hz from the start (seed 100, the held-out sample, as ``drs bench perception``
 renders them).
 
@@ -61,7 +62,7 @@ def one_run(cwd: Path, sets: list[str], scenes, wrists, timeout_s: float = 60.0)
     proc = subprocess.Popen([sys.executable, "-m", "services.perception", "--listen", endpoint,
                              *[a for s in sets for a in ("--set", s)]], cwd=cwd, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    alive_s = valid_s = None
+    alive_s = valid_s = cpu_s = None
     try:
         with ZenohBus(BusConfig(connect=[endpoint])) as bus:
             watch = bus.watch_liveliness(keys.alive("perception"))
@@ -82,13 +83,22 @@ def one_run(cwd: Path, sets: list[str], scenes, wrists, timeout_s: float = 60.0)
                     f = codec.decode(rx.payload, Features)
                     if f.tip_valid and f.light_valid and valid_s is None:
                         valid_s = time.monotonic() - t0
+                        cpu_s = cpu_seconds(proc.pid)
                 next_t += 1 / 30
                 time.sleep(max(0.0, next_t - time.monotonic()))
     finally:
         proc.terminate()
         proc.wait(timeout=20)
     return {"liveliness_s": None if alive_s is None else round(alive_s, 2),
-            "first_valid_features_s": None if valid_s is None else round(valid_s, 2)}
+            "first_valid_features_s": None if valid_s is None else round(valid_s, 2),
+            "cpu_s_at_first_valid": None if cpu_s is None else round(cpu_s, 2)}
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds the process has used (Linux /proc): the start-up's cost in CPU
+    time, which a loaded machine stretches less than the wall time."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main() -> int:
@@ -101,7 +111,7 @@ def main() -> int:
     scenes, wrists = frames()
     runs = [one_run(Path(args.cwd).resolve(), args.set, scenes, wrists) for _ in range(args.runs)]
     med = {k: statistics.median(r[k] for r in runs if r[k] is not None) if any(r[k] is not None for r in runs)
-           else None for k in ("liveliness_s", "first_valid_features_s")}
+           else None for k in ("liveliness_s", "first_valid_features_s", "cpu_s_at_first_valid")}
     print(json.dumps({"bench": "perception_ready", "command": " ".join(["python", *sys.argv]), "cwd": args.cwd,
                       "runs": runs, "median": med, "load_average": [round(x, 2) for x in os.getloadavg()]},
                      indent=2))

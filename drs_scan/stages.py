@@ -41,19 +41,18 @@ class _TimedEstimator:
         self.inner = inner
         self.ms = 0.0
 
-    def scene(self, *a: Any, **kw: Any) -> Any:
+    def _timed(self, f: Any, *a: Any, **kw: Any) -> Any:
         t0 = time.perf_counter()
         try:
-            return self.inner.scene(*a, **kw)
+            return f(*a, **kw)
         finally:
             self.ms += (time.perf_counter() - t0) * 1000.0
 
+    def scene(self, *a: Any, **kw: Any) -> Any:
+        return self._timed(self.inner.scene, *a, **kw)
+
     def wrist(self, *a: Any, **kw: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return self.inner.wrist(*a, **kw)
-        finally:
-            self.ms += (time.perf_counter() - t0) * 1000.0
+        return self._timed(self.inner.wrist, *a, **kw)
 
 
 def _hop(tx: Any, inbox: Any, key: str, payload: bytes, qos: Any) -> tuple[float, Any]:
