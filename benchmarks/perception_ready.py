@@ -88,7 +88,11 @@ def one_run(cwd: Path, sets: list[str], scenes, wrists, timeout_s: float = 60.0)
                 time.sleep(max(0.0, next_t - time.monotonic()))
     finally:
         proc.terminate()
-        proc.wait(timeout=20)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # a loaded machine: it gets its turn late
+            proc.kill()
+            proc.wait()
     return {"liveliness_s": None if alive_s is None else round(alive_s, 2),
             "first_valid_features_s": None if valid_s is None else round(valid_s, 2),
             "cpu_s_at_first_valid": None if cpu_s is None else round(cpu_s, 2)}
