@@ -15,6 +15,7 @@ names. ``tests/unit/perception/test_export.py`` fails on a stale shipped export.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -193,6 +194,12 @@ def exported_net(models_dir: str | Path, kind: str, cfg: PerceptionConfig) -> tu
     return net, info.typed_spec()
 
 
+def with_fine_crop(tip_spec: TipSpec, fine_spec: TipSpec) -> TipSpec:
+    """The coarse spec with the fine stage's own crop size: the fine network's input is the square
+    it was trained (and exported) on, whatever the coarse checkpoint's spec says."""
+    return dataclasses.replace(tip_spec, fine_crop_px=fine_spec.fine_crop_px)
+
+
 def load_networks(cfg: PerceptionConfig) -> Networks:
     """The service's networks from ``cfg.models_dir`` in ``cfg.runtime``: the exported files for
     ``onnxruntime`` / ``openvino`` (refused when stale, :func:`check_fresh`), the checkpoints for
@@ -211,8 +218,9 @@ def load_networks(cfg: PerceptionConfig) -> Networks:
     fine = None
     if tip_spec.refine:
         if info_path(models, "tip_fine").exists():
-            fine, _ = exported_net(models, "tip_fine", cfg)
+            fine, fine_spec = exported_net(models, "tip_fine", cfg)
             kinds.append("tip_fine")
+            tip_spec = with_fine_crop(tip_spec, fine_spec)
         else:
             log.warning("%s missing: tip from the coarse stage only", onnx_path(models, "tip_fine"))
     check_fresh(models, kinds)

@@ -89,7 +89,11 @@ def networks_of(modules: dict[str, tuple[nn.Module, object]], wrap: object = Non
         module = modules[kind][0]
         return wrap(kind, module) if callable(wrap) else TorchNet(module, device)  # type: ignore[return-value]
 
+    from .runtime import with_fine_crop
+
     spec = {k: v[1] for k, v in modules.items()}
+    if "tip_fine" in spec:
+        spec["tip"] = with_fine_crop(spec["tip"], spec["tip_fine"])  # type: ignore[arg-type]
     return Networks(net("tip"), spec["tip"], net("light"), spec["light"], net("height"), spec["height"],  # type: ignore[arg-type]
                     net("tip_fine") if "tip_fine" in modules else None, runtime=runtime)
 
