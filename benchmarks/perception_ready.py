@@ -114,8 +114,10 @@ def main() -> int:
     sys.path.insert(0, str(ROOT))
     scenes, wrists = frames()
     runs = [one_run(Path(args.cwd).resolve(), args.set, scenes, wrists) for _ in range(args.runs)]
-    med = {k: statistics.median(r[k] for r in runs if r[k] is not None) if any(r[k] is not None for r in runs)
-           else None for k in ("liveliness_s", "first_valid_features_s", "cpu_s_at_first_valid")}
+    med: dict[str, float | None] = {}
+    for k in ("liveliness_s", "first_valid_features_s", "cpu_s_at_first_valid"):
+        got = [float(v) for r in runs if (v := r[k]) is not None]
+        med[k] = statistics.median(got) if got else None
     print(json.dumps({"bench": "perception_ready", "command": " ".join(["python", *sys.argv]), "cwd": args.cwd,
                       "runs": runs, "median": med, "load_average": [round(x, 2) for x in os.getloadavg()]},
                      indent=2))
