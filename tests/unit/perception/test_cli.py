@@ -62,11 +62,11 @@ def test_bench_reports_cpu_latency_and_rate(trained, tmp_path) -> None:
 
 def test_bench_renders_its_own_twin_frames_without_a_data_set(tmp_path) -> None:
     out = tmp_path / "bench.json"
-    assert main(["bench", "perception", "--frames", "6", "--distinct-frames", "3", "--runtimes", "onnxruntime",
+    assert main(["bench", "perception", "--frames", "10", "--distinct-frames", "3", "--runtimes", "onnxruntime",
                  "--threaded-s", "0", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["frames_from"].startswith("rendered by the twin, seed 100: 3 scene + 3 wrist frames of lamb_liver")
-    assert res["runtimes"]["onnxruntime"]["frames"] == 6 and "torchscript_latency_ms_p95" not in res
+    assert res["runtimes"]["onnxruntime"]["frames"] == 10 and "torchscript_latency_ms_p95" not in res
 
 
 @pytest.mark.parametrize("text", ["0.5", "a,b", "1.2,0.5", "0,1", "1,2,3"])
