@@ -81,8 +81,9 @@ def test_a_height_ensemble_runs_through_eval_and_refuses_to_overwrite_a_member(t
     data, models = trained
     ens = tmp_path / "models"
     ens.mkdir()
-    for kind in ("tip", "tip_fine", "light", "spectral"):
-        (ens / f"{kind}.pt").write_bytes((models / f"{kind}.pt").read_bytes())
+    for kind in ("tip", "tip_fine", "light", "spectral"):  # with their exports
+        for suffix in (".pt", ".onnx", ".onnx.json"):
+            (ens / f"{kind}{suffix}").write_bytes((models / f"{kind}{suffix}").read_bytes())
     height = str(models / "height.pt")
     assert main(["train", "height", "--data", str(data), "--out", str(tmp_path / "b"), "--epochs", "1",
                  "--steps-per-epoch", "2", "--batch-size", "4", "--seed", "1", "--spec", "input_hw=[32,32]"]) == 0
@@ -91,6 +92,8 @@ def test_a_height_ensemble_runs_through_eval_and_refuses_to_overwrite_a_member(t
     assert "also a member" in capsys.readouterr().err
     assert main(["perception", "ensemble", height, other, "--out", str(ens / "height.pt")]) == 0
     assert "height ensemble of 2" in capsys.readouterr().out
+    assert main(["perception", "export", "--check", "--models", str(ens)]) == 1  # the new height is not exported
+    assert main(["perception", "export", "--models", str(ens), "--kinds", "height"]) == 0
     out = tmp_path / "eval.json"
     assert main(["perception", "eval", "--data", str(data), "--models", str(ens), "--json", str(out)]) == 0
     assert json.loads(out.read_text())["wrist_frames"] == 24
