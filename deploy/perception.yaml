@@ -10,7 +10,7 @@ providers:                  # ONNX Runtime execution providers, in order; a GPU 
 provider_options: {}        # per provider, e.g. {CUDAExecutionProvider: {device_id: "0"}}
 device: cpu                 # runtime torch: cpu or cuda (cuda:0, ...); runtime openvino: CPU unless set (GPU, ...)
 num_threads: 1              # intra-op threads: 1 beats 2 on 2 shared cores (docs/index.md, e2e p99 50 -> 33 ms)
-num_interop_threads: 1      # inter-op threads: >= 2 runs the height ensemble's members in parallel (ONNX Runtime)
+num_interop_threads: 1      # inter-op threads: >= 2 runs the height ensemble's members in parallel (slower on ONNX Runtime)
 models_dir: models/perception
 wrist_after_scene: true     # a wrist frame waits for its stamp's scene frame to be processed first (scene camera alive)
 publish_hz: 30.0            # predictions for skipped frames are not published closer than 0.9/publish_hz

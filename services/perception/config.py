@@ -167,7 +167,7 @@ class PerceptionConfig:
     num_interop_threads: int = 1
     """Inter-op threads: with ONNX Runtime ≥ 2 runs independent branches of a graph in parallel
     (the height ensemble's members; ``ExecutionMode.ORT_PARALLEL``); 1 runs them one after the
-    other."""
+    other, which is faster for the shipped ensemble (1.2 against 3.4 ms, docs/perception.md)."""
     models_dir: str = "models/perception"
     wrist_after_scene: bool = True
     """A wrist frame waits for the scene frame of its stamp to be processed first (unless the

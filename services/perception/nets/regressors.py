@@ -43,8 +43,9 @@ class MeanEnsemble(nn.Module):
     """Regressors of one architecture, trained apart, run on the same input: the mean of their
     (N,) outputs. Averaging members whose errors are not fully correlated lowers the error's
     spread (a deep ensemble); each member keeps its own weights under ``members.<i>``. Exported
-    to ONNX the members are independent branches of one graph, which ONNX Runtime runs in
-    parallel with two or more inter-op threads (``num_interop_threads``, docs/perception.md)."""
+    to ONNX the members are independent branches of one graph, which ONNX Runtime can run in
+    parallel with two or more inter-op threads (``num_interop_threads``; slower for the shipped
+    members, docs/perception.md)."""
 
     def __init__(self, members: list[nn.Module]) -> None:
         super().__init__()
