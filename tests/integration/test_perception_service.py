@@ -80,13 +80,18 @@ def test_service_over_zenoh_with_fake_estimator(zenoh_pair) -> None:
 
 @pytest.fixture
 def random_models(tmp_path: Path) -> Path:
+    """Random-weight checkpoints exported to ONNX, as ``drs perception export`` ships them."""
+    from services.perception.export import export_all
+
     specs = ModelSpecs()
     for kind, spec in [("tip", specs.tip), ("tip_fine", specs.tip), ("light", specs.light),
                        ("height", specs.height)]:
         checkpoint.save(tmp_path / f"{kind}.pt", kind, spec, checkpoint.build(kind, spec))
+    export_all(tmp_path)
     return tmp_path
 
 
+@pytest.mark.timeout(600)  # the fixture exports four networks
 def test_service_process_starts_publishes_and_stops_cleanly(random_models: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = dict(os.environ, DRS_LOG_LEVEL="WARNING")
