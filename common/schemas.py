@@ -321,7 +321,8 @@ class AreaPlan:
 class ServoStatus:
     """Servo's stage and errors at >= 10 Hz. ``reason`` explains an abort or a rejected target;
     ``refusal`` is the :class:`Refusal` value of the last refused target ("" if none since the
-    last accepted one).
+    last accepted one) and ``refused_line_id`` that target's id: :meth:`refuses` tells whether a
+    given target was refused (never match ``reason``'s text, which is for people).
 
     Area scans (``rows > 0``): ``row`` is the raster row being scanned (0-based; -1 on a joining
     segment, in approach, lift and retract), ``rows`` the plan's number of rows, ``pass_index``
@@ -342,12 +343,17 @@ class ServoStatus:
     progress: float = 0.0
     rejected: int = 0
     refusal: str = ""
+    refused_line_id: str = ""
     row: int = -1
     rows: int = 0
     pass_index: int = -1
     passes: int = 0
     area_done: float = 0.0
     plan_seq: int = -1
+
+    def refuses(self, line_id: str) -> bool:
+        """Whether this status says servo refused the target ``line_id`` (its last refusal)."""
+        return bool(self.refusal) and self.refused_line_id == line_id
 
 
 @dataclass

@@ -87,7 +87,7 @@ def run_area(client: SystemClient, target: AreaTarget, timeout_s: float = 300.0)
                 s = decoder.decode(r.key, r.payload, ServoStatus)
                 if s is None:
                     continue
-                if f"target {target.line_id!r} rejected" in s.reason:
+                if s.refuses(target.line_id):
                     raise ClientError(f"servo rejected {target.line_id}: {s.reason} ({s.refusal})")
                 if s.line_id != target.line_id:
                     continue

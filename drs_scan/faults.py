@@ -926,7 +926,7 @@ class FaultSystem:
         self.bus.publish(self.keys.target, Target(start_px, end_px, speed_mm_s or self.cfg.speed_mm_s, line_id,
                                                   sample_id))
         accepted = self.status.wait(
-            lambda s: (s.line_id == line_id and s.stage == "approach") or f"target {line_id!r} rejected" in s.reason,
+            lambda s: (s.line_id == line_id and s.stage == "approach") or s.refuses(line_id),
             30.0, f"servo accepting {line_id}")
         if accepted.stage != "approach" or accepted.line_id != line_id:
             raise FaultError(accepted.reason)

@@ -420,7 +420,7 @@ class TrialRunner:
             states += self._decode_all(self.states, RobotState)
             for s in new_status:
                 statuses.append(s)
-                if f"target {line_id!r} rejected" in s.reason:
+                if s.refuses(line_id):
                     raise TargetRejected(f"servo rejected {line_id}: {s.reason}")
                 if s.line_id != line_id:
                     continue

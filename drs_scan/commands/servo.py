@@ -79,7 +79,7 @@ def wait_outcome(status_inbox: Any, line_id: str, timeout_s: float) -> dict[str,
         if st is None:
             continue
         last = st
-        if f"target {line_id!r} rejected" in st.reason:
+        if st.refuses(line_id):
             return {"outcome": "rejected", "line_id": line_id, "reason": st.reason, "stage": st.stage,
                     "refusal": st.refusal}
         if st.line_id != line_id:

@@ -300,11 +300,14 @@ def _decimated(points: collections.deque, most: int) -> list[list[float]]:
     return [list(p) for p in out]
 
 
-def rejection_reason(status_reason: str, line_id: str) -> str | None:
-    """Why servo refused ``line_id``, if ``status_reason`` says it did (servo's notice
-    ``target 'ID' rejected: WHY``, the form ``drs line --wait`` follows too)."""
+def rejection_reason(st: ServoStatus, line_id: str) -> str | None:
+    """Why servo refused ``line_id``, if ``st`` says it did (its ``refusal`` and
+    ``refused_line_id``; the reason shown is servo's text, with the refusal's name)."""
+    if not st.refuses(line_id):
+        return None
     prefix = f"target {line_id!r} rejected: "
-    return status_reason[len(prefix):] if status_reason.startswith(prefix) else None
+    text = st.reason[len(prefix):] if st.reason.startswith(prefix) else st.reason
+    return f"{text} ({st.refusal})"
 
 
 @dataclass
@@ -343,7 +346,7 @@ class ConsoleState:
     estop_timer: EStopTimer | None = None
     estop_delays_ms: list[float] = field(default_factory=list)
     notice: str = ""
-    """servo's newest refusal of any target (``target 'ID' rejected: WHY``): the page shows it for a
+    """servo's newest refusal of any target (its reason text): the page shows it for a
     line it sent that no refusal names (one whose id servo could not read)."""
     notices: int = 0
 
@@ -399,11 +402,11 @@ class ConsoleState:
     def on_servo_status(self, st: ServoStatus) -> None:
         with self._lock:
             self.servo = st
-            if st.rejected != self._rejected and st.reason.startswith("target ") and " rejected: " in st.reason:
+            if st.rejected != self._rejected and st.refusal:
                 self.notice, self.notices = st.reason, self.notices + 1  # servo counts its refusals
             self._rejected = st.rejected
             for rec in self.lines.values():
-                why = rejection_reason(st.reason, rec.line_id)
+                why = rejection_reason(st, rec.line_id)
                 if why is not None and rec.state == "sent":
                     rec.state, rec.reason = "refused", why
             current = self.lines.get(st.line_id)

@@ -85,6 +85,7 @@ class ServoController:
         self.camera = camera or configured_camera(cfg.jacobian.camera)  # maps area targets onto the tissue
         self.area: AreaRun | None = None
         self.refusal = ""  # Refusal value of the last refused target ("" since an accepted one)
+        self.refused_line_id = ""  # that target's id
         self.refused_for = Refusal.BUSY  # why submit_target/submit_area refused last
         self.plan_seq = -1
         self.estimator = estimator
@@ -235,6 +236,7 @@ class ServoController:
         self._scan = ScanState()
         self.notice = ""
         self.refusal = ""
+        self.refused_line_id = ""
         self._set_stage(Stage.APPROACH, "")
 
     def _area_line(self) -> None:
@@ -628,6 +630,7 @@ class ServoController:
             line_id=self.line.line_id if self.line else "", reason=self.reason or self.notice,
             error_px=[float(x) for x in self._error], height_err_mm=float(self._d_mm),
             beta=float(self._beta), progress=self.progress(), rejected=self.rejected, refusal=self.refusal,
+            refused_line_id=self.refused_line_id,
         )
         if self.area is not None:
             self.area.fill_status(st, self.stage == Stage.SCAN, self.progress())

@@ -215,6 +215,7 @@ class ServoService:
         ctl = self.controller
         ctl.rejected += 1
         ctl.refusal = refusal.value
+        ctl.refused_line_id = line_id
         ctl.notice = f"target {line_id!r} rejected: {why}"
         self.decoder.reject(key, why)
         self._rejected_in_pass = True  # one status per pass says so (a flood must not stall control)

@@ -115,14 +115,18 @@ def test_command_log_keeps_and_writes_every_command_with_its_origin() -> None:
     assert rows[1]["ok"] is False and rows[1]["args"] == {"start": [1]} and rows[0]["robot_ns"] == 42
 
 
-def test_rejection_reason_follows_servo_s_notice() -> None:
-    assert rejection_reason("target 'a' rejected: line is 2.0 px long (minimum 5.0 px)", "a") == \
-        "line is 2.0 px long (minimum 5.0 px)"
-    assert rejection_reason("target 'ab' rejected: x", "a") is None
+def test_rejection_reason_follows_servo_s_refusal_and_its_line_id() -> None:
+    st = status(Stage.IDLE, "", "target 'a' rejected: line is 2.0 px long (minimum 5.0 px)", rejected=1,
+                refusal="invalid", refused="a")
+    assert rejection_reason(st, "a") == "line is 2.0 px long (minimum 5.0 px) (invalid)"
+    assert rejection_reason(st, "ab") is None  # another target: never a match on the text
+    assert rejection_reason(status(Stage.IDLE, "", st.reason, rejected=1), "a") is None  # no refusal field
 
 
-def status(stage: str, line_id: str, reason: str = "", progress: float = 0.0, rejected: int = 0) -> ServoStatus:
-    return ServoStatus(1, 0, stage, line_id, reason, progress=progress, rejected=rejected)
+def status(stage: str, line_id: str, reason: str = "", progress: float = 0.0, rejected: int = 0,
+           refusal: str = "", refused: str = "") -> ServoStatus:
+    return ServoStatus(1, 0, stage, line_id, reason, progress=progress, rejected=rejected, refusal=refusal,
+                       refused_line_id=refused)
 
 
 def features(u: float, v: float, valid: bool = True) -> Features:
@@ -150,7 +154,7 @@ def test_state_marks_a_refused_line_with_servo_s_reason_and_keeps_it() -> None:
     st = ConsoleState(ConsoleConfig())
     st.on_target(Target([10, 10], [11, 10], 5.0, "bad"), from_console=True)
     why = "target 'bad' rejected: line is 1.0 px long (minimum 5.0 px)"
-    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1))
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1, refusal="invalid", refused="bad"))
     st.on_servo_status(status(Stage.IDLE, "", ""))
     (line,) = st.snapshot()["lines"]
     assert line["state"] == "refused" and "minimum" in line["reason"]
@@ -224,9 +228,9 @@ def test_the_map_fills_in_with_each_spectrum_at_the_light_centre() -> None:
 def test_state_keeps_servo_s_newest_refusal_of_any_target() -> None:
     st = ConsoleState(ConsoleConfig())
     why = "target '?' rejected: Target: unknown field(s) ['polygon']"
-    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1))
-    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1))  # the notice held on status: no new refusal
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1, refusal="malformed", refused="?"))
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=1, refusal="malformed", refused="?"))  # held: no new one
     st.on_servo_status(status(Stage.ABORTED, "L", "e-stop: operator", rejected=1))
     assert st.snapshot()["notice"] == {"text": why, "n": 1}
-    st.on_servo_status(status(Stage.IDLE, "", why, rejected=2))  # the same refusal again
+    st.on_servo_status(status(Stage.IDLE, "", why, rejected=2, refusal="malformed", refused="?"))  # the same again
     assert st.snapshot()["notice"]["n"] == 2

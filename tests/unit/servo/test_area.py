@@ -282,8 +282,9 @@ def test_the_service_publishes_the_plan_reports_progress_and_refuses_with_the_re
     assert rig.svc.snapshot()["plan"]["line_id"] == "svc-a"  # the servo/cmd/status reply's data
     rig.user.publish(KEYS.target, json.dumps({"polygon": poly, "id": "svc-b"}).encode())  # while busy
     rig.run(0.1)
-    busy = [s for s in rig.statuses if "svc-b" in s.reason]
-    assert busy and busy[-1].refusal == Refusal.BUSY
+    busy = [s for s in rig.statuses if s.refuses("svc-b")]
+    assert busy and busy[-1].refusal == Refusal.BUSY and busy[-1].refused_line_id == "svc-b"
+    assert not busy[-1].refuses("svc-a")  # the area in progress was not refused
     rig.run(30.0, until=lambda: rig.stage() == Stage.DONE)
     assert rig.stage() == Stage.DONE
     mine = [s for s in rig.statuses if s.line_id == "svc-a" and s.stage == Stage.SCAN]

@@ -263,7 +263,8 @@ def test_a_rejected_target_raises_with_servo_reason_and_is_not_run_again() -> No
     hub = FakeHub()
     sim = ScriptedSystem(hub)
     sim._plan = lambda t: sim.bus.publish(  # type: ignore[method-assign]
-        KEYS.servo_status, ServoStatus(sim.t_ns, 0, Stage.IDLE, "", f"target {t.line_id!r} rejected: busy"))
+        KEYS.servo_status, ServoStatus(sim.t_ns, 0, Stage.IDLE, "", f"target {t.line_id!r} rejected: busy",
+                                         refusal="busy", refused_line_id=t.line_id))
     recoveries: list[int] = []
     sim.thread.start()
     try:
